@@ -1,0 +1,418 @@
+"""The abstract interfaces every plugin implements, builtin or third-party.
+
+Each plugin class has a ``name`` (the ``type`` a spec uses) and a pydantic ``Config`` with
+``extra="forbid"``. hevo builds a plugin as ``cls(cls.Config(**section))``.
+
+Who calls what, in one rollout (all inside the rollout's own process)::
+
+    scene = simulator.open(case)              # the frozen world for this case
+    controls = interface.open(scene)          # the primitives every harness builds on
+    tools = harness.build_tools(controls)     # the evolvable part
+    agent.run(session)                        # acts only through session.call(tool, args)
+    verdict = scene.success()                 # the detector; only the rollout runner calls it
+
+and in one round (in the driver): ``optimizer.propose`` -> gate -> ``executor.run`` ->
+``selector.decide``.
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, ClassVar
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from .models import Case, Decision, Evaluation, Proposal, RejectedEntry, Rollout
+
+if TYPE_CHECKING:
+    import numpy as np
+
+    from .session import AgentSession
+
+
+class PluginConfig(BaseModel):
+    """Base of every plugin's ``Config``: strict, so a typo in a spec is an error."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Plugin:
+    """Common base: a ``name`` and a ``Config``. Subclasses override both."""
+
+    name: ClassVar[str] = ""
+    kind: ClassVar[str] = ""
+
+    class Config(PluginConfig):
+        pass
+
+    def __init__(self, config: PluginConfig | None = None) -> None:
+        self.config = config if config is not None else self.Config()
+
+
+# --------------------------------------------------------------------------- world
+
+
+@dataclass(frozen=True)
+class Pose:
+    """A pose in the world frame: position in metres, orientation as a unit quaternion (w, x, y, z)."""
+
+    pos: tuple[float, float, float]
+    quat: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+
+    def to_dict(self) -> dict[str, list[float]]:
+        return {"pos": [round(v, 5) for v in self.pos], "quat": [round(v, 5) for v in self.quat]}
+
+
+@dataclass
+class Frame:
+    """One camera frame. ``rgb`` is HxWx3 uint8 (top row first), ``depth`` HxW metres,
+    ``segmentation`` HxW int object ids (0 = none; names in ``labels``)."""
+
+    camera: str
+    rgb: np.ndarray
+    depth: np.ndarray | None
+    segmentation: np.ndarray | None
+    intrinsics: np.ndarray  # 3x3
+    extrinsics: np.ndarray  # 4x4, camera-to-world, OpenCV convention (x right, y down, z forward)
+    labels: dict[int, str] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class TaskInfo:
+    name: str
+    instruction: str
+    objects: tuple[str, ...] = ()
+
+
+class Scene(abc.ABC):
+    """A live episode of one case. Created by :meth:`Simulator.open`; only the rollout runner and
+    the interface hold it. Harness code never receives a Scene."""
+
+    info: TaskInfo
+    control_dt: float = 0.05
+
+    @abc.abstractmethod
+    def cameras(self) -> list[str]:
+        """Names of the cameras :meth:`render` accepts."""
+
+    @abc.abstractmethod
+    def render(self, camera: str, width: int, height: int, depth: bool = True) -> Frame:
+        """Render one camera. Called by the interface for screenshots and point clouds."""
+
+    @abc.abstractmethod
+    def eef_pose(self) -> Pose:
+        """The gripper's current pose (tool centre point)."""
+
+    @abc.abstractmethod
+    def gripper_opening(self) -> float:
+        """0.0 fully closed .. 1.0 fully open."""
+
+    @abc.abstractmethod
+    def apply(self, dpos: Sequence[float], drot: Sequence[float], gripper: float) -> None:
+        """Advance one control step.
+
+        Args:
+            dpos: desired translation of the gripper this step, metres, world frame.
+            drot: desired rotation this step, axis-angle radians, world frame.
+            gripper: -1.0 open .. 1.0 close.
+        """
+
+    @abc.abstractmethod
+    def contacts(self) -> list[str]:
+        """Names of task objects touching the gripper's fingers now."""
+
+    @abc.abstractmethod
+    def held_object(self) -> str | None:
+        """The task object held between the fingers, if any (the interface's grasp sensor)."""
+
+    @abc.abstractmethod
+    def success(self) -> bool:
+        """The task's own success detector. Called by the rollout runner only."""
+
+    def workspace(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        """Axis-aligned bounds (lo, hi) the target gripper may be placed in."""
+        return ((-0.4, -0.4, 0.75), (0.4, 0.4, 1.3))
+
+    def close(self) -> None:  # noqa: B027 - optional hook
+        """Release the episode's resources."""
+
+
+class Simulator(Plugin):
+    """A frozen benchmark: tasks, the cases' initial states and the success detectors."""
+
+    kind = "simulator"
+
+    @classmethod
+    @abc.abstractmethod
+    def task_names(cls, config: PluginConfig) -> list[str]:
+        """Tasks this simulator offers with this config. Must be cheap: the spec validator calls it
+        before anything runs, in the driver, without importing the physics engine."""
+
+    @abc.abstractmethod
+    def open(self, case: Case) -> Scene:
+        """Build the world for ``case``: the same case gives the same initial state in any process.
+        Called by the rollout runner once per rollout."""
+
+    def close(self) -> None:  # noqa: B027 - optional hook
+        """Called when the worker process that owns this simulator ends."""
+
+
+# --------------------------------------------------------------------------- interface
+
+
+@dataclass(frozen=True)
+class Image:
+    """An encoded picture a tool returns (PNG or JPEG bytes)."""
+
+    data: bytes
+    format: str = "png"
+    label: str = ""
+
+
+@dataclass(frozen=True)
+class Feedback:
+    """Controller feedback from :meth:`Controls.execute`."""
+
+    reached: bool
+    residual_m: float
+    residual_deg: float
+    steps: int
+    contacts: tuple[str, ...]
+    holding: str | None
+    gripper_opening: float
+    pose: Pose
+    blocked: bool = False
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "reached": self.reached,
+            "residual_m": round(self.residual_m, 4),
+            "residual_deg": round(self.residual_deg, 2),
+            "steps": self.steps,
+            "contacts": list(self.contacts),
+            "holding": self.holding,
+            "gripper_opening": round(self.gripper_opening, 3),
+            "pose": self.pose.to_dict(),
+            "blocked": self.blocked,
+        }
+
+
+class Controls(abc.ABC):
+    """The interface primitives of one episode, handed to the harness's ``build_tools``.
+
+    This is everything a harness can reach of the world: views, the virtual target gripper, the
+    gripper command, execution with feedback, and perception (point cloud, segmentation). The
+    detector and privileged simulator state are not here.
+    """
+
+    instruction: str
+    #: Set by the rollout runner: receives ``(kind, data)`` for every controller event, so the
+    #: timeline holds controller feedback whatever the harness chooses to show the agent.
+    listener: Callable[[str, dict[str, Any]], None] | None = None
+
+    def report(self, kind: str, data: dict[str, Any]) -> None:
+        """Implementations call this: ``report("execute", feedback.to_dict())`` at the end of
+        :meth:`execute`, ``report("gripper", {"close": bool})`` from :meth:`set_gripper` and
+        ``report("target", {"pose": ..., "clipped": bool})`` from :meth:`set_target`."""
+        if self.listener is not None:
+            self.listener(kind, data)
+
+    @abc.abstractmethod
+    def views(self) -> list[str]:
+        """Named views :meth:`screenshot` accepts."""
+
+    @abc.abstractmethod
+    def screenshot(self, view: str | None = None, width: int | None = None,
+                   height: int | None = None) -> Image:
+        """A picture of the scene with the target gripper drawn in."""
+
+    @abc.abstractmethod
+    def target(self) -> Pose:
+        """The virtual target gripper's pose."""
+
+    @abc.abstractmethod
+    def set_target(self, pose: Pose) -> Pose:
+        """Place the target gripper (clipped to the workspace); returns the pose it took."""
+
+    @abc.abstractmethod
+    def set_gripper(self, close: bool) -> None:
+        """Command the gripper; applied by the next :meth:`execute`."""
+
+    @abc.abstractmethod
+    def execute(self, waypoints: Sequence[Pose] | None = None, max_steps: int = 200,
+                tolerance_m: float = 0.005) -> Feedback:
+        """Drive the real controller through ``waypoints`` (default: to the target) and report."""
+
+    @abc.abstractmethod
+    def robot_pose(self) -> Pose:
+        """The real gripper's pose now."""
+
+    @abc.abstractmethod
+    def objects(self) -> list[str]:
+        """Task objects perception can segment."""
+
+    @abc.abstractmethod
+    def point_cloud(self, max_points: int = 20000) -> tuple[np.ndarray, np.ndarray]:
+        """Fused coloured point cloud of the scene: (N, 3) xyz metres and (N, 3) uint8 rgb."""
+
+    @abc.abstractmethod
+    def object_points(self, name: str) -> np.ndarray:
+        """(N, 3) points of one object from depth and segmentation, as a perception module sees it."""
+
+    def frames(self) -> list[tuple[str, bytes]]:
+        """Frames the interface kept for evidence (name, PNG bytes); the runner stores them."""
+        return []
+
+    def close(self) -> None:  # noqa: B027 - optional hook
+        """Release the episode's views."""
+
+
+class Interface(Plugin):
+    """Turns a Scene into :class:`Controls` (rendered views, a browser GUI, ...)."""
+
+    kind = "interface"
+
+    @abc.abstractmethod
+    def open(self, scene: Scene) -> Controls:
+        """Called by the rollout runner once per rollout, after :meth:`Simulator.open`."""
+
+    def close(self) -> None:  # noqa: B027 - optional hook
+        """Called when the worker process ends (a browser shared across rollouts closes here)."""
+
+
+# --------------------------------------------------------------------------- agents
+
+
+class TaskAgent(Plugin):
+    """The agent that operates the robot through the harness's tools."""
+
+    kind = "agent"
+
+    @property
+    def deterministic(self) -> bool:
+        """True when the same case, harness and settings always give the same rollout (enables
+        the rollout cache). Default False."""
+        return False
+
+    @abc.abstractmethod
+    def run(self, session: AgentSession) -> None:
+        """Operate the robot until the episode ends.
+
+        Called by the rollout runner once per rollout. Act only through ``session.call``; record
+        model turns with ``session.record_turn``. Return when the session is ``done`` or the agent
+        gives up; raise on a crash (the rollout ends with ``agent_crash``).
+        """
+
+
+@dataclass(frozen=True)
+class ProposalRequest:
+    """Everything an optimizer sees in one round (never the held-out set)."""
+
+    round: int
+    attempt: int
+    worktree: Path
+    champion: str
+    evidence_dir: Path
+    rejected: tuple[RejectedEntry, ...]
+    protected_paths: tuple[str, ...]
+    seed: int
+    repair: tuple[str, ...] = ()
+    transcript_dir: Path | None = None
+
+
+class Optimizer(Plugin):
+    """Proposes one bounded change to the harness per round."""
+
+    kind = "optimizer"
+
+    @abc.abstractmethod
+    def propose(self, request: ProposalRequest) -> Proposal:
+        """Make exactly one commit on top of ``request.champion`` in ``request.worktree``.
+
+        Called by the loop once per round, and again with ``request.repair`` (the gate's reasons)
+        after a failed gate, up to the spec's repair tries. On a repair try the worktree still
+        holds the failed commit: amend it or reset and commit again.
+        """
+
+
+class Selector(Plugin):
+    """Decides whether a challenger replaces the champion."""
+
+    kind = "selector"
+
+    @abc.abstractmethod
+    def decide(self, champion: Evaluation, challenger: Evaluation) -> Decision:
+        """Called by the loop after both evaluations are complete on the same cases."""
+
+    def settled(self, champion: Evaluation, partial: Evaluation, remaining: int) -> bool:
+        """True when no outcome of the ``remaining`` cases can change :meth:`decide`'s verdict.
+        The loop may then stop the challenger's evaluation early. Default: never."""
+        return False
+
+
+@dataclass(frozen=True)
+class RolloutJob:
+    """A rollout to run, self-contained so it can cross a process or machine boundary."""
+
+    case: Case
+    harness_commit: str
+    harness_dir: str
+    run_dir: str
+    record_path: str
+    components: dict[str, dict[str, Any]]  # kind -> {"type": name, **config}
+    time_limit_s: float
+    max_turns: int
+    seed: int
+    label: str = ""
+
+
+class Executor(Plugin):
+    """Runs rollout jobs, in parallel where it can."""
+
+    kind = "executor"
+
+    @abc.abstractmethod
+    def run(self, jobs: Sequence[RolloutJob], on_done: Callable[[Rollout], None],
+            should_stop: Callable[[], bool] | None = None) -> list[Rollout]:
+        """Run every job; call ``on_done`` in the driver as each rollout finishes.
+
+        Called by the loop once per evaluation with the rollouts not yet recorded. A rollout that
+        passes its time limit ends with ``time_limit``; a worker crash is retried (bounded) and
+        then ends with ``infra_error``; one rollout's crash never ends the evaluation. When
+        ``should_stop()`` turns true, cancel what is queued or running and return.
+        """
+
+
+PLUGIN_KINDS: dict[str, type[Plugin]] = {
+    "simulator": Simulator,
+    "interface": Interface,
+    "agent": TaskAgent,
+    "optimizer": Optimizer,
+    "selector": Selector,
+    "executor": Executor,
+}
+
+__all__ = [
+    "PLUGIN_KINDS",
+    "Controls",
+    "Executor",
+    "Feedback",
+    "Field",
+    "Frame",
+    "Image",
+    "Interface",
+    "Optimizer",
+    "Plugin",
+    "PluginConfig",
+    "Pose",
+    "ProposalRequest",
+    "RolloutJob",
+    "Scene",
+    "Selector",
+    "Simulator",
+    "TaskAgent",
+    "TaskInfo",
+]

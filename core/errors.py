@@ -1,0 +1,62 @@
+"""Errors that reach the user. The CLI prints a :class:`HevoError` without a traceback and exits 2."""
+
+from __future__ import annotations
+
+import difflib
+from collections.abc import Iterable
+
+
+class HevoError(Exception):
+    """Base of every error hevo raises on purpose: the message says what, where and how to fix."""
+
+    exit_code = 2
+
+
+class SpecError(HevoError):
+    """The campaign spec is invalid. Carries one line per problem: ``field.path: what; fix``."""
+
+    def __init__(self, problems: list[str], source: str | None = None) -> None:
+        self.problems = problems
+        self.source = source
+        head = f"invalid campaign spec {source}" if source else "invalid campaign spec"
+        super().__init__(head + ":\n" + "\n".join(f"  - {p}" for p in problems))
+
+
+class PluginError(HevoError):
+    """A plugin could not be found, loaded or registered."""
+
+
+class HarnessError(HevoError):
+    """The harness repository or its manifest is unusable."""
+
+
+class GateError(HevoError):
+    """Raised by an optimizer that cannot produce a challenger at all (not a failed gate check)."""
+
+
+class ResumeError(HevoError):
+    """An existing run directory cannot be resumed with this spec."""
+
+
+class BudgetExceeded(HevoError):
+    """The campaign stopped cleanly because its budget would be exceeded."""
+
+
+def suggest(name: str, available: Iterable[str]) -> str:
+    """Return ``"Did you mean 'x'? "`` for the closest available name, or an empty string."""
+    names = list(available)
+    close = difflib.get_close_matches(name, names, n=1, cutoff=0.6)
+    if not close:
+        # separators are the most common slip: champion-challenger vs champion_challenger
+        norm = {n.replace("-", "_").lower(): n for n in names}
+        hit = norm.get(name.replace("-", "_").lower())
+        close = [hit] if hit else []
+    return f"Did you mean '{close[0]}'? " if close else ""
+
+
+def unknown_name(kind: str, name: str, available: Iterable[str]) -> str:
+    names = sorted(available)
+    return (
+        f"unknown {kind} '{name}'. {suggest(name, names)}"
+        f"Available: {', '.join(names) if names else '(none installed)'}"
+    )

@@ -1,0 +1,251 @@
+"""Frozen records that cross process and plugin boundaries.
+
+Every model here is immutable and JSON-serialisable: the journal, the per-rollout records, the
+executor's job queue and the evidence manifest are all made of them.
+"""
+
+from __future__ import annotations
+
+import re
+from enum import StrEnum
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+_TASK_RE = re.compile(r"^[A-Za-z0-9_.\-/]+$")
+
+
+class Frozen(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class Case(Frozen):
+    """One reproducible episode: a task of the simulator and the seed that fixes its start."""
+
+    task: str = Field(description="Task name as the simulator knows it, e.g. 'lift'.")
+    seed: int = Field(ge=0, description="Seed that fixes the initial placement.")
+
+    @field_validator("task")
+    @classmethod
+    def _task_name(cls, v: str) -> str:
+        if not _TASK_RE.match(v):
+            raise ValueError(f"task name {v!r} may only use letters, digits and _ . - /")
+        return v
+
+    @property
+    def key(self) -> str:
+        return f"{self.task}:{self.seed}"
+
+    @property
+    def slug(self) -> str:
+        """A file-name-safe form of :attr:`key`."""
+        return f"{self.task.replace('/', '__')}__{self.seed}"
+
+    @classmethod
+    def parse(cls, text: str) -> Case:
+        task, sep, seed = text.rpartition(":")
+        if not sep or not seed.isdigit():
+            raise ValueError(f"case {text!r} is not of the form TASK:SEED (e.g. 'lift:3')")
+        return cls(task=task, seed=int(seed))
+
+    def __str__(self) -> str:
+        return self.key
+
+
+class CaseSet(Frozen):
+    """A named, ordered list of distinct cases (the training sample D, or the held-out set)."""
+
+    name: str
+    cases: tuple[Case, ...]
+
+    @model_validator(mode="after")
+    def _distinct(self) -> CaseSet:
+        seen: set[str] = set()
+        for c in self.cases:
+            if c.key in seen:
+                raise ValueError(f"case {c.key} appears twice in case set {self.name!r}")
+            seen.add(c.key)
+        return self
+
+    def __len__(self) -> int:
+        return len(self.cases)
+
+    @property
+    def tasks(self) -> list[str]:
+        return list(dict.fromkeys(c.task for c in self.cases))
+
+
+class ExitReason(StrEnum):
+    """Why a rollout ended. Only ``done`` means the agent ended the episode itself."""
+
+    done = "done"
+    turn_limit = "turn_limit"
+    time_limit = "time_limit"
+    agent_crash = "agent_crash"
+    infra_error = "infra_error"
+    agent_stopped = "agent_stopped"  # the agent exited without ending the episode
+
+
+class Usage(Frozen):
+    """Token usage of one agent run, or a sum of them."""
+
+    input_tokens: int = 0
+    cached_input_tokens: int = 0
+    output_tokens: int = 0
+    reasoning_tokens: int = 0
+    cost_usd: float = 0.0
+
+    def __add__(self, other: Usage) -> Usage:
+        return Usage(
+            input_tokens=self.input_tokens + other.input_tokens,
+            cached_input_tokens=self.cached_input_tokens + other.cached_input_tokens,
+            output_tokens=self.output_tokens + other.output_tokens,
+            reasoning_tokens=self.reasoning_tokens + other.reasoning_tokens,
+            cost_usd=self.cost_usd + other.cost_usd,
+        )
+
+    @property
+    def total_tokens(self) -> int:
+        return self.input_tokens + self.output_tokens
+
+
+EventKind = Literal["turn", "tool_call", "feedback", "message", "error", "note"]
+
+
+class TimelineEvent(Frozen):
+    """One entry of a rollout's ordered timeline.
+
+    ``turn``: a model turn (its text in ``text``). ``tool_call``: a call with ``name``,
+    ``arguments``, the result text in ``text``, structured result in ``data`` (controller
+    feedback lives here) and ``is_error``. ``message``: text the agent showed. ``error``: an
+    error outside a tool call. ``feedback``: a controller event reported by the interface
+    (``name`` is ``execute``, ``gripper`` or ``target``; the payload in ``data``), recorded by the
+    control plane whatever the harness shows. ``note``: something the control plane recorded.
+    """
+
+    t: float = Field(description="Seconds since the rollout started.")
+    kind: EventKind
+    name: str | None = None
+    arguments: dict[str, Any] | None = None
+    text: str = ""
+    data: dict[str, Any] | None = None
+    is_error: bool = False
+    images: tuple[str, ...] = Field(
+        default=(), description="Frames attached to this event, relative to the run directory."
+    )
+
+
+class Rollout(Frozen):
+    """The record of one rollout: a case run under one harness commit by the task agent."""
+
+    case: Case
+    harness_commit: str
+    agent: str
+    success: bool = Field(description="The simulator's detector, never the agent's claim.")
+    exit_reason: ExitReason
+    timeline: tuple[TimelineEvent, ...] = ()
+    wall_s: float = 0.0
+    turns: int = 0
+    tool_calls: int = 0
+    usage: Usage = Usage()
+    error: str | None = None
+    attempts: int = Field(default=1, description="1 + infrastructure retries.")
+    frames: tuple[str, ...] = ()
+    instruction: str = ""
+    cache_key: str | None = None
+    cached: bool = False
+
+
+class Evaluation(Frozen):
+    """A harness commit evaluated on a case set."""
+
+    harness_commit: str
+    case_set: str
+    rollouts: tuple[Rollout, ...]
+
+    @property
+    def successes(self) -> int:
+        return sum(r.success for r in self.rollouts)
+
+    @property
+    def n(self) -> int:
+        return len(self.rollouts)
+
+    @property
+    def rate(self) -> float:
+        return self.successes / self.n if self.rollouts else 0.0
+
+    def by_case(self) -> dict[str, Rollout]:
+        return {r.case.key: r for r in self.rollouts}
+
+    @property
+    def usage(self) -> Usage:
+        total = Usage()
+        for r in self.rollouts:
+            total = total + r.usage
+        return total
+
+
+class Decision(Frozen):
+    """A selector's verdict on a challenger."""
+
+    promote: bool
+    reason: str
+    statistic: dict[str, float] = Field(default_factory=dict)
+
+
+GateCheck = Literal[
+    "no_commit",
+    "not_one_commit",
+    "empty_commit",
+    "protected_path",
+    "invalid_manifest",
+    "tests_failed",
+    "tests_timeout",
+]
+
+
+class GateResult(Frozen):
+    passed: bool
+    failures: tuple[GateCheck, ...] = ()
+    reasons: tuple[str, ...] = ()
+    changed_paths: tuple[str, ...] = ()
+    tests_output: str = ""
+    wall_s: float = 0.0
+
+
+class Proposal(Frozen):
+    """What an optimizer returns: it has committed in the worktree it was given."""
+
+    message: str = ""
+    usage: Usage = Usage()
+    transcript: str | None = Field(
+        default=None, description="Path of the optimizer's transcript, relative to the run dir."
+    )
+    detail: dict[str, Any] = Field(default_factory=dict)
+
+
+class RejectedEntry(Frozen):
+    """One line of the rejected log shown to the optimizer."""
+
+    round: int
+    commit: str | None
+    summary: str
+    reason: str
+    successes: int | None = None
+    champion_successes: int | None = None
+
+
+class Round(Frozen):
+    """One round of Algorithm 1."""
+
+    index: int
+    champion: str
+    challenger: str | None
+    gate: GateResult
+    attempts: int
+    champion_successes: int
+    challenger_successes: int | None
+    decision: Decision | None
+    summary: str = ""
+    usage: Usage = Usage()

@@ -1,0 +1,160 @@
+"""The plugin registry: a typed facade over pluggy so the rest of hevo never calls raw hooks.
+
+Builtins (``hevo.plugins.builtin``) are registered exactly like third-party plugins, which arrive
+through the ``hevo`` entry-point group. ``HEVO_DISABLE_PLUGINS=a,b`` blocks named entry points
+(or distributions); ``HEVO_DISABLE_PLUGIN_AUTOLOAD=1`` loads builtins only.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+from dataclasses import dataclass
+from importlib.metadata import entry_points
+from typing import Any
+
+import pluggy
+
+from . import hookspecs
+from .contracts import PLUGIN_KINDS, Plugin
+from .errors import PluginError, unknown_name
+
+GROUP = "hevo"
+_HOOK_OF_KIND = {
+    "simulator": "hevo_register_simulators",
+    "interface": "hevo_register_interfaces",
+    "agent": "hevo_register_agents",
+    "optimizer": "hevo_register_optimizers",
+    "selector": "hevo_register_selectors",
+    "executor": "hevo_register_executors",
+}
+KIND_LABEL = {"agent": "task agent"}
+
+
+@dataclass(frozen=True)
+class PluginInfo:
+    kind: str
+    name: str
+    cls: type[Plugin]
+    source: str  # entry point or module that registered it
+    distribution: str
+    version: str
+
+
+class Registry:
+    def __init__(self, autoload: bool | None = None, extra: list[Any] | None = None) -> None:
+        self.pm = pluggy.PluginManager(GROUP)
+        self.pm.add_hookspecs(hookspecs)
+        self._sources: dict[int, tuple[str, str, str]] = {}
+        from hevo.plugins import builtin
+
+        self._register(builtin, "hevo.plugins.builtin", "hevo", _version("hevo"))
+        if autoload is None:
+            autoload = os.environ.get("HEVO_DISABLE_PLUGIN_AUTOLOAD", "") in ("", "0")
+        if autoload:
+            self._load_entry_points()
+        for obj in extra or []:
+            self._register(obj, getattr(obj, "__name__", repr(obj)), "(in-process)", "")
+        self._by_kind = self._collect()
+
+    def _register(self, obj: Any, source: str, dist: str, version: str) -> None:
+        self.pm.register(obj, name=source)
+        self._sources[id(obj)] = (source, dist, version)
+
+    def _load_entry_points(self) -> None:
+        blocked = {b.strip() for b in os.environ.get("HEVO_DISABLE_PLUGINS", "").split(",")
+                   if b.strip()}
+        for ep in entry_points(group=GROUP):
+            dist = ep.dist.name if ep.dist else "?"
+            if ep.name in blocked or dist in blocked or ep.value in blocked:
+                continue
+            if ep.value == "hevo.plugins.builtin":
+                continue
+            try:
+                obj = ep.load()
+            except Exception as e:
+                raise PluginError(
+                    f"plugin {ep.name!r} from distribution {dist!r} failed to import "
+                    f"({ep.value}): {type(e).__name__}: {e}. Fix the package, or block it with "
+                    f"HEVO_DISABLE_PLUGINS={ep.name}"
+                ) from e
+            version = ep.dist.version if ep.dist else ""
+            self._register(obj, f"{ep.name} = {ep.value}", dist, version)
+
+    def _collect(self) -> dict[str, dict[str, PluginInfo]]:
+        out: dict[str, dict[str, PluginInfo]] = {k: {} for k in _HOOK_OF_KIND}
+        for kind, hookname in _HOOK_OF_KIND.items():
+            base = PLUGIN_KINDS[kind]
+            hook = getattr(self.pm.hook, hookname)
+            for impl in hook.get_hookimpls():
+                source, dist, version = self._sources.get(
+                    id(impl.plugin), (impl.plugin_name, "?", ""))
+                classes = impl.function() or []
+                for cls in classes:
+                    if not (isinstance(cls, type) and issubclass(cls, base)):
+                        raise PluginError(f"{source}: {hookname} returned {cls!r}, which is not a "
+                                          f"subclass of hevo.core.{base.__name__}")
+                    if not cls.name:
+                        raise PluginError(f"{source}: {cls.__qualname__} has no `name`")
+                    prev = out[kind].get(cls.name)
+                    if prev is not None:
+                        raise PluginError(
+                            f"duplicate {KIND_LABEL.get(kind, kind)} name {cls.name!r}: "
+                            f"registered by {prev.source} ({prev.distribution}) and by {source} "
+                            f"({dist}). Rename one, or block one with HEVO_DISABLE_PLUGINS")
+                    out[kind][cls.name] = PluginInfo(kind, cls.name, cls, source, dist, version)
+        return out
+
+    def names(self, kind: str) -> list[str]:
+        return sorted(self._by_kind[kind])
+
+    def get(self, kind: str, name: str) -> type[Plugin]:
+        info = self._by_kind[kind].get(name)
+        if info is None:
+            raise PluginError(unknown_name(KIND_LABEL.get(kind, kind), name, self._by_kind[kind]))
+        return info.cls
+
+    def all(self) -> list[PluginInfo]:
+        return [i for k in _HOOK_OF_KIND for i in sorted(self._by_kind[k].values(),
+                                                          key=lambda x: x.name)]
+
+    def build(self, kind: str, section: dict[str, Any]) -> Plugin:
+        """Instantiate a plugin from a spec section ``{"type": name, **config}``."""
+        section = dict(section)
+        cls = self.get(kind, section.pop("type"))
+        return cls(cls.Config(**section))
+
+    # observer hooks, always called with keywords
+    def notify(self, hook: str, **kwargs: Any) -> None:
+        getattr(self.pm.hook, hook)(**kwargs)
+
+
+def _version(dist: str) -> str:
+    try:
+        from importlib.metadata import version
+
+        return version(dist)
+    except Exception:
+        return "0+unknown"
+
+
+_default: Registry | None = None
+
+
+def registry() -> Registry:
+    """The process-wide registry (built on first use)."""
+    global _default
+    if _default is None:
+        _default = Registry()
+    return _default
+
+
+def reset_registry() -> None:
+    global _default
+    _default = None
+
+
+def import_string(path: str) -> Any:
+    mod, _, attr = path.partition(":")
+    obj = importlib.import_module(mod)
+    return getattr(obj, attr) if attr else obj

@@ -1,0 +1,311 @@
+"""The campaign spec: one YAML file, validated whole before anything runs."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Any
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from .errors import SpecError, suggest, unknown_name
+from .models import Case, CaseSet
+
+KIND_OF_SECTION = {
+    "simulator": "simulator",
+    "interface": "interface",
+    "agent": "agent",
+    "optimizer": "optimizer",
+    "selector": "selector",
+    "executor": "executor",
+}
+DEFAULT_PROTECTED = ("harness.yaml:schema_version",)
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class PluginSection(BaseModel):
+    """``{type: name, ...config}``; the config is checked against the plugin's own ``Config``."""
+
+    model_config = ConfigDict(extra="allow")
+    type: str = Field(description="Plugin name (see `hevo plugins`).")
+
+
+class HarnessSection(_Strict):
+    repo: Path = Field(description="Path of the harness git repository (relative to the spec).")
+    ref: str = Field("main", description="Base ref: the baseline harness H0.")
+    init_from: str | None = Field(
+        None, description="If the repository does not exist yet, create it from this shipped "
+        "harness (e.g. 'baseline'), as `hevo init` would.")
+
+
+class SeedRange(_Strict):
+    start: int = Field(0, ge=0, description="First seed.")
+    count: int = Field(ge=1, le=100000, description="Number of consecutive seeds.")
+
+
+class CasesSection(_Strict):
+    """Either ``tasks`` x ``seeds``, or an explicit ``cases`` list of ``TASK:SEED``."""
+
+    tasks: list[str] | None = Field(None, description="Task names of the simulator.")
+    seeds: list[int] | SeedRange | None = Field(None, description="Seeds: a list or {start, count}.")
+    cases: list[str] | None = Field(None, description="Explicit cases, 'TASK:SEED'.")
+
+    @model_validator(mode="after")
+    def _one_form(self) -> CasesSection:
+        grid = self.tasks is not None or self.seeds is not None
+        if grid and self.cases is not None:
+            raise ValueError("give either tasks and seeds, or cases, not both")
+        if not grid and self.cases is None:
+            raise ValueError("give tasks and seeds (e.g. tasks: [lift], seeds: {count: 5}) or cases")
+        if grid and (not self.tasks or self.seeds is None):
+            raise ValueError("tasks and seeds go together: give both, each non-empty")
+        if isinstance(self.seeds, list) and any(s < 0 for s in self.seeds):
+            raise ValueError("seeds must be >= 0")
+        return self
+
+    def to_caseset(self, name: str) -> CaseSet:
+        if self.cases is not None:
+            cases = tuple(Case.parse(c) for c in self.cases)
+        else:
+            assert self.tasks is not None and self.seeds is not None
+            seeds = (list(range(self.seeds.start, self.seeds.start + self.seeds.count))
+                     if isinstance(self.seeds, SeedRange) else list(self.seeds))
+            cases = tuple(Case(task=t, seed=s) for t in self.tasks for s in seeds)
+        return CaseSet(name=name, cases=cases)
+
+
+class RolloutSection(_Strict):
+    time_limit_s: float = Field(1800, gt=0, le=86400, description="Wall-clock limit per rollout.")
+    max_turns: int = Field(200, ge=1, le=10000, description="Hard cap on tool calls per rollout.")
+    max_frames: int = Field(12, ge=0, le=1000, description="Frames kept per rollout as evidence.")
+    retries: int = Field(2, ge=0, le=10, description="Retries of a rollout whose worker crashed.")
+
+
+class GateSection(_Strict):
+    repair_tries: int = Field(2, ge=0, le=10, description="Times a failed challenger goes back "
+                              "to the optimizer for repair before it is rejected.")
+    test_timeout_s: float = Field(300, gt=0, le=7200, description="Limit on the harness's tests.")
+    run_tests: bool = Field(True, description="Run the harness's own tests in the gate.")
+
+
+class CampaignSpec(_Strict):
+    name: str = Field(description="Campaign name: names the branch, refs and results.")
+    seed: int = Field(0, ge=0, description="Seed of the optimizer and agent noise.")
+    harness: HarnessSection
+    simulator: PluginSection
+    interface: PluginSection
+    agent: PluginSection
+    optimizer: PluginSection
+    selector: PluginSection
+    executor: PluginSection = PluginSection(type="local")
+    train: CasesSection
+    heldout: CasesSection | None = None
+    rounds: int = Field(ge=0, le=1000, description="Rounds T.")
+    nodes: int = Field(1, ge=1, le=50, description="Held-out nodes: the final champion plus "
+                       "nodes-1 other challengers spread over the rounds.")
+    rollout: RolloutSection = RolloutSection()
+    gate: GateSection = GateSection()
+    protected_paths: list[str] = Field(default_factory=list, description="Globs the optimizer "
+                                       "may not touch, relative to the harness repository.")
+    results_dir: Path = Field(description="Where the run lives (relative to the spec).")
+    budget_usd: float | None = Field(None, ge=0, description="Stop between rollouts before "
+                                     "spending more than this (task + optimizer agents).")
+
+    @field_validator("name")
+    @classmethod
+    def _slug(cls, v: str) -> str:
+        if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.\-]{0,63}", v):
+            raise ValueError("use 1-64 letters, digits, '_', '-' or '.', starting with a letter "
+                             "or digit (it names a git branch)")
+        return v
+
+    # resolved views
+    def train_set(self) -> CaseSet:
+        return self.train.to_caseset("train")
+
+    def heldout_set(self) -> CaseSet | None:
+        return self.heldout.to_caseset("heldout") if self.heldout else None
+
+    def section(self, kind: str) -> dict[str, Any]:
+        sec: PluginSection = getattr(self, kind)
+        return {"type": sec.type, **(sec.model_extra or {})}
+
+
+_FIX = {
+    "missing": "add it",
+    "extra_forbidden": "remove it (or check its spelling)",
+    "int_parsing": "use a whole number",
+    "int_type": "use a whole number",
+    "float_parsing": "use a number",
+    "bool_parsing": "use true or false",
+    "greater_than_equal": "raise it",
+    "greater_than": "raise it",
+    "less_than_equal": "lower it",
+    "less_than": "lower it",
+    "string_type": "use a string",
+    "list_type": "use a list",
+}
+
+
+def _loc(prefix: str, loc: tuple[Any, ...]) -> str:
+    parts = [prefix] if prefix else []
+    for p in loc:
+        if isinstance(p, int):
+            parts[-1:] = [f"{parts[-1]}[{p}]"] if parts else [f"[{p}]"]
+        elif p in ("list[int]", "SeedRange", "function-after[_one_form(), CasesSection]"):
+            continue
+        else:
+            parts.append(str(p))
+    return ".".join(parts) or "(top level)"
+
+
+def pydantic_problems(e: ValidationError, prefix: str = "", model: type[BaseModel] | None = None
+                      ) -> list[str]:
+    out: list[str] = []
+    seen: set[str] = set()
+    for err in e.errors():
+        where = _loc(prefix, err["loc"])
+        msg = err["msg"].removeprefix("Value error, ")
+        fix = _FIX.get(err["type"], "")
+        if err["type"] == "extra_forbidden" and model is not None:
+            allowed = sorted(model.model_fields)
+            key = str(err["loc"][-1])
+            fix = f"remove it. {suggest(key, allowed)}Allowed here: {', '.join(allowed)}"
+        line = f"{where}: {msg}" + (f"; fix: {fix}" if fix else "")
+        if line not in seen:
+            seen.add(line)
+            out.append(line)
+    return out
+
+
+def _nested_model(model: type[BaseModel], loc: tuple[Any, ...]) -> type[BaseModel] | None:
+    cur: Any = model
+    for p in loc[:-1]:
+        f = cur.model_fields.get(p) if isinstance(p, str) and hasattr(cur, "model_fields") else None
+        if f is None:
+            continue
+        ann = f.annotation
+        for cand in getattr(ann, "__args__", (ann,)):
+            if isinstance(cand, type) and issubclass(cand, BaseModel):
+                cur = cand
+                break
+    return cur if isinstance(cur, type) and issubclass(cur, BaseModel) else None
+
+
+def load_spec(path: Path, registry: Any | None = None) -> CampaignSpec:
+    """Read, validate and resolve a campaign spec. Raises :class:`SpecError` listing every problem."""
+    from .plugins import KIND_LABEL
+    from .plugins import registry as default_registry
+
+    reg = registry or default_registry()
+    src = str(path)
+    if not path.is_file():
+        raise SpecError([f"{path}: no such file; fix: check the path"], None)
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as e:
+        raise SpecError([f"(file): not valid YAML: {e}"], src) from e
+    if not isinstance(raw, dict):
+        raise SpecError(["(top level): a spec is a mapping of keys (name:, harness:, ...)"], src)
+
+    problems: list[str] = []
+    try:
+        spec = CampaignSpec.model_validate(raw)
+    except ValidationError as e:
+        for err in e.errors():
+            model = _nested_model(CampaignSpec, err["loc"]) if err["type"] == "extra_forbidden" \
+                else None
+            single = ValidationError.from_exception_data(e.title, [err])  # type: ignore[list-item]
+            problems += pydantic_problems(single, model=model or CampaignSpec)
+        raise SpecError(problems, src) from None
+
+    # resolve paths against the spec's folder
+    base = path.resolve().parent
+    spec = spec.model_copy(update={
+        "results_dir": (base / spec.results_dir).resolve(),
+        "harness": spec.harness.model_copy(update={"repo": (base / spec.harness.repo).resolve()}),
+    })
+
+    # plugin sections: type and config
+    configs: dict[str, Any] = {}
+    for section, kind in KIND_OF_SECTION.items():
+        sec = spec.section(section)
+        name = sec.pop("type")
+        label = KIND_LABEL.get(kind, kind)
+        try:
+            cls = reg.get(kind, name)
+        except Exception:
+            problems.append(f"{section}.type: {unknown_name(label, name, reg.names(kind))}")
+            continue
+        try:
+            configs[section] = cls.Config(**sec)
+        except ValidationError as e:
+            problems += pydantic_problems(e, prefix=section, model=cls.Config)
+
+    # cases
+    sets: dict[str, CaseSet] = {}
+    for which in ("train", "heldout"):
+        cs = getattr(spec, which)
+        if cs is None:
+            continue
+        try:
+            sets[which] = cs.to_caseset(which)
+        except (ValueError, ValidationError) as e:
+            msg = e.errors()[0]["msg"] if isinstance(e, ValidationError) else str(e)
+            problems.append(f"{which}: {msg.removeprefix('Value error, ')}; fix: list each case "
+                            "once, as TASK:SEED")
+    if "simulator" in configs:
+        simcls = reg.get("simulator", spec.simulator.type)
+        try:
+            tasks = set(simcls.task_names(configs["simulator"]))
+        except Exception as e:
+            problems.append(f"simulator: cannot list its tasks: {e}")
+            tasks = set()
+        for which, cs in sets.items():
+            for t in cs.tasks:
+                if tasks and t not in tasks:
+                    problems.append(f"{which}: {unknown_name('task', t, tasks)}")
+    if "train" in sets and "heldout" in sets:
+        both = [c.key for c in sets["train"].cases if c.key in {h.key for h in sets["heldout"].cases}]
+        if both:
+            problems.append(f"heldout: shares {len(both)} case(s) with train ({', '.join(both[:5])}"
+                            f"{', ...' if len(both) > 5 else ''}); fix: held-out cases must be "
+                            "disjoint from training cases (other tasks or other seeds)")
+    if spec.nodes > 1 and spec.heldout is None:
+        problems.append("nodes: held-out nodes need a heldout case set; fix: add heldout: or "
+                        "set nodes: 1")
+
+    # harness repository
+    repo = spec.harness.repo
+    if not repo.exists() and spec.harness.init_from is None:
+        problems.append(f"harness.repo: {repo} does not exist; fix: run `hevo init {repo}` or set "
+                        "harness.init_from: baseline")
+    elif repo.exists() and not (repo / ".git").exists():
+        problems.append(f"harness.repo: {repo} is not a git repository; fix: `git init` it or "
+                        "point to one")
+    elif repo.exists():
+        from .harness import git
+
+        if not git(repo, "rev-parse", "--verify", "--quiet", f"{spec.harness.ref}^{{commit}}",
+                   check=False):
+            problems.append(f"harness.ref: {spec.harness.ref!r} is not a commit in {repo}; fix: "
+                            "name an existing branch, tag or commit")
+    if spec.results_dir.is_relative_to(repo):
+        problems.append("results_dir: inside the harness repository; fix: keep results outside "
+                        "it, the optimizer must not see them")
+    for p in spec.protected_paths:
+        if p.startswith("/") or ".." in Path(p).parts:
+            problems.append(f"protected_paths: {p!r} must be relative to the harness repository")
+
+    if problems:
+        raise SpecError(problems, src)
+    return spec
+
+
+def dump_resolved(spec: CampaignSpec) -> dict[str, Any]:
+    """The canonical form stored in the run directory and compared on resume."""
+    return spec.model_dump(mode="json")

@@ -1,0 +1,1 @@
+"""Shipped harnesses (package data); `hevo init DIR` copies one."""

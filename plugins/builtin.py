@@ -1,0 +1,50 @@
+"""Registers hevo's builtin plugins. Imports stay cheap: each plugin module imports its heavy
+dependencies (robosuite, mujoco, cv2, viser, ...) inside the methods that need them."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from hevo.core import hookimpl
+
+
+@hookimpl
+def hevo_register_selectors() -> list[type[Any]]:
+    from .selectors import ChampionChallenger, PairedTest, Unconditional
+
+    return [Unconditional, ChampionChallenger, PairedTest]
+
+
+@hookimpl
+def hevo_register_executors() -> list[type[Any]]:
+    from .executors.local import LocalExecutor
+
+    return [LocalExecutor]
+
+
+@hookimpl
+def hevo_register_simulators() -> list[type[Any]]:
+    from .simulators.robosuite import RobosuiteSimulator
+
+    return [RobosuiteSimulator]
+
+
+@hookimpl
+def hevo_register_interfaces() -> list[type[Any]]:
+    from .interfaces.camera import CameraInterface
+
+    return [CameraInterface]
+
+
+@hookimpl
+def hevo_register_agents() -> list[type[Any]]:
+    from .agents.scripted import ScriptedAgent
+
+    return [ScriptedAgent]
+
+
+@hookimpl
+def hevo_register_optimizers() -> list[type[Any]]:
+    from .optimizers.mutate import MutateOptimizer
+
+    return [MutateOptimizer]

@@ -1,0 +1,1 @@
+"""Contract test classes and honest fakes for plugin authors and for hevo's own tests."""
