@@ -367,6 +367,7 @@ class RolloutJob:
     max_turns: int
     seed: int
     label: str = ""
+    max_frames: int = 12
 
 
 class Executor(Plugin):

@@ -1,0 +1,92 @@
+"""Append-only journal and atomic files: the run directory survives ``kill -9``.
+
+Each journal record is one JSON line written with a single ``write`` on an ``O_APPEND`` file
+and fsynced. On open, a torn last line (a crash mid-write) is cut off, so the journal is always
+a sequence of whole records.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+
+def atomic_write(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` so a reader sees the old file or the whole new one."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+class Journal:
+    """One JSON record per line: ``{"seq": n, "t": unix time, "event": name, ...}``."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self._repair()
+        self.records: list[dict[str, Any]] = list(self._read())
+        self._fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+
+    def _repair(self) -> None:
+        if not self.path.exists():
+            return
+        data = self.path.read_bytes()
+        if not data:
+            return
+        good = data if data.endswith(b"\n") else data[: data.rfind(b"\n") + 1]
+        # a last line can also be whole-looking but not JSON if the write was torn at a newline
+        lines = good.splitlines(keepends=True)
+        while lines:
+            try:
+                json.loads(lines[-1])
+                break
+            except ValueError:
+                lines.pop()
+        fixed = b"".join(lines)
+        if fixed != data:
+            with open(self.path, "r+b") as f:
+                f.truncate(len(fixed))
+                f.flush()
+                os.fsync(f.fileno())
+
+    def _read(self) -> Iterator[dict[str, Any]]:
+        if not self.path.exists():
+            return
+        with open(self.path) as f:
+            for line in f:
+                if line.strip():
+                    yield json.loads(line)
+
+    def append(self, event: str, **fields: Any) -> dict[str, Any]:
+        rec = {"seq": len(self.records), "t": round(time.time(), 3), "event": event, **fields}
+        line = (json.dumps(rec, default=str, separators=(",", ":")) + "\n").encode()
+        n = os.write(self._fd, line)
+        if n != len(line):  # pragma: no cover - a full disk
+            raise OSError(f"short write to {self.path}")
+        os.fsync(self._fd)
+        self.records.append(rec)
+        return rec
+
+    def events(self, name: str) -> list[dict[str, Any]]:
+        return [r for r in self.records if r["event"] == name]
+
+    def last(self, name: str) -> dict[str, Any] | None:
+        for r in reversed(self.records):
+            if r["event"] == name:
+                return r
+        return None
+
+    def close(self) -> None:
+        try:
+            os.close(self._fd)
+        except OSError:
+            pass
