@@ -368,6 +368,7 @@ class RolloutJob:
     seed: int
     label: str = ""
     max_frames: int = 12
+    retries: int = 2
 
 
 class Executor(Plugin):

@@ -210,11 +210,14 @@ class HarnessRepo:
 def init_harness(dest: Path, template: str = "baseline") -> str:
     """Copy a shipped harness to ``dest`` and make it a git repository with one commit.
 
+    ``template`` names a shipped harness (``baseline``) or is the path of a harness folder.
     Returns the commit. Refuses a non-empty ``dest``.
     """
     from importlib.resources import files
 
     src = Path(str(files("hevo.harnesses"))) / template
+    if (Path(template) / MANIFEST).is_file():  # a harness folder of the user's
+        src = Path(template)
     if not (src / MANIFEST).is_file():
         available = sorted(p.name for p in Path(str(files("hevo.harnesses"))).iterdir()
                            if (p / MANIFEST).is_file())

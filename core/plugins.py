@@ -2,7 +2,9 @@
 
 Builtins (``hevo.plugins.builtin``) are registered exactly like third-party plugins, which arrive
 through the ``hevo`` entry-point group. ``HEVO_DISABLE_PLUGINS=a,b`` blocks named entry points
-(or distributions); ``HEVO_DISABLE_PLUGIN_AUTOLOAD=1`` loads builtins only.
+(or distributions); ``HEVO_DISABLE_PLUGIN_AUTOLOAD=1`` loads builtins only;
+``HEVO_PLUGINS=module,module`` registers plugin modules that are not packaged (worker processes
+inherit it, so a local plugin works in rollouts too).
 """
 
 from __future__ import annotations
@@ -53,6 +55,14 @@ class Registry:
             autoload = os.environ.get("HEVO_DISABLE_PLUGIN_AUTOLOAD", "") in ("", "0")
         if autoload:
             self._load_entry_points()
+        for modname in [m.strip() for m in os.environ.get("HEVO_PLUGINS", "").split(",")
+                        if m.strip()]:
+            try:
+                mod = importlib.import_module(modname)
+            except Exception as e:
+                raise PluginError(f"HEVO_PLUGINS names {modname!r}, which failed to import: "
+                                  f"{type(e).__name__}: {e}") from e
+            self._register(mod, modname, "(HEVO_PLUGINS)", "")
         for obj in extra or []:
             self._register(obj, getattr(obj, "__name__", repr(obj)), "(in-process)", "")
         self._by_kind = self._collect()
@@ -89,7 +99,11 @@ class Registry:
             for impl in hook.get_hookimpls():
                 source, dist, version = self._sources.get(
                     id(impl.plugin), (impl.plugin_name, "?", ""))
-                classes = impl.function() or []
+                try:
+                    classes = impl.function() or []
+                except Exception as e:
+                    raise PluginError(f"{source} ({dist}): {hookname} failed: "
+                                      f"{type(e).__name__}: {e}") from e
                 for cls in classes:
                     if not (isinstance(cls, type) and issubclass(cls, base)):
                         raise PluginError(f"{source}: {hookname} returned {cls!r}, which is not a "

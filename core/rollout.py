@@ -82,6 +82,7 @@ def run_rollout(job: RolloutJob, world_: RolloutWorld | None = None) -> Rollout:
             max_turns=min(job.max_turns, harness.manifest.limits.max_turns),
             time_limit_s=job.time_limit_s,
             seed=job.seed,
+            case=job.case,
         )
         sess = session
 

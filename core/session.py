@@ -5,7 +5,7 @@ from __future__ import annotations
 import time
 from typing import Any
 
-from .models import ExitReason, TimelineEvent, Usage
+from .models import Case, ExitReason, TimelineEvent, Usage
 from .tools import Toolbox, ToolResult
 
 
@@ -26,6 +26,7 @@ class AgentSession:
         max_turns: int,
         time_limit_s: float,
         seed: int,
+        case: Case | None = None,
     ) -> None:
         self.toolbox = toolbox
         self.system_prompt = system_prompt
@@ -34,6 +35,8 @@ class AgentSession:
         self.max_turns = max_turns
         self.time_limit_s = time_limit_s
         self.seed = seed
+        #: the case, for logging and for fakes; a fair agent acts on ``instruction`` alone
+        self.case = case
         self.t0 = time.monotonic()
         self.timeline: list[TimelineEvent] = []
         self.images: list[tuple[int, bytes, str]] = []  # (event index, data, format)

@@ -294,6 +294,8 @@ def load_spec(path: Path, registry: Any | None = None) -> CampaignSpec:
                    check=False):
             problems.append(f"harness.ref: {spec.harness.ref!r} is not a commit in {repo}; fix: "
                             "name an existing branch, tag or commit")
+        else:
+            problems += _check_manifest_at(repo, spec.harness.ref)
     if spec.results_dir.is_relative_to(repo):
         problems.append("results_dir: inside the harness repository; fix: keep results outside "
                         "it, the optimizer must not see them")
@@ -304,6 +306,30 @@ def load_spec(path: Path, registry: Any | None = None) -> CampaignSpec:
     if problems:
         raise SpecError(problems, src)
     return spec
+
+
+def _check_manifest_at(repo: Path, ref: str) -> list[str]:
+    """The base harness's manifest must be valid before any rollout runs."""
+    import tempfile
+
+    from .errors import HarnessError
+    from .harness import git, load_manifest
+
+    with tempfile.TemporaryDirectory(prefix="hevo-manifest-") as tmp:
+        # export the tree at ref without touching the user's checkout
+        archive = Path(tmp) / "tree.tar"
+        git(repo, "archive", "--format=tar", "-o", str(archive), ref)
+        import tarfile
+
+        with tarfile.open(archive) as tf:
+            tf.extractall(tmp, filter="data")
+        try:
+            load_manifest(Path(tmp))
+        except HarnessError as e:
+            msg = str(e).replace(tmp, f"{repo}@{ref}")
+            return [f"harness.ref: the harness at {ref!r} is not valid: {msg}; fix: repair "
+                    "harness.yaml in the repository and commit"]
+    return []
 
 
 def dump_resolved(spec: CampaignSpec) -> dict[str, Any]:

@@ -1,0 +1,469 @@
+"""The evolution loop (Algorithm 1 of the paper), persistent and resumable.
+
+Everything the loop decides is journaled before it acts on it, and every finished rollout has
+its own record, so running the same spec again continues exactly where the last run stopped.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import hashlib
+import json
+import shutil
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+from .contracts import Executor, Optimizer, ProposalRequest, RolloutJob, Selector, TaskAgent
+from .errors import BudgetExceeded, GateError, HarnessError, ResumeError
+from .evidence import build_evidence
+from .gate import check as gate_check
+from .harness import HarnessRepo, init_harness
+from .journal import Journal, atomic_write
+from .models import (
+    Case,
+    CaseSet,
+    Decision,
+    Evaluation,
+    GateResult,
+    RejectedEntry,
+    Rollout,
+    Round,
+    Usage,
+)
+from .plugins import Registry, registry
+from .rollout import read_record
+from .spec import CampaignSpec, dump_resolved
+
+#: spec fields that may change between runs of one campaign
+MUTABLE_FIELDS = ("nodes", "budget_usd")
+
+
+class Reporter(Protocol):
+    def evaluation_started(self, label: str, total: int, done: int) -> None: ...
+    def rollout_finished(self, label: str, rollout: Rollout) -> None: ...
+    def evaluation_finished(self, label: str, evaluation: Evaluation) -> None: ...
+    def round_finished(self, rnd: Round) -> None: ...
+    def message(self, text: str) -> None: ...
+
+
+class NullReporter:
+    def evaluation_started(self, label: str, total: int, done: int) -> None:
+        pass
+
+    def rollout_finished(self, label: str, rollout: Rollout) -> None:
+        pass
+
+    def evaluation_finished(self, label: str, evaluation: Evaluation) -> None:
+        pass
+
+    def round_finished(self, rnd: Round) -> None:
+        pass
+
+    def message(self, text: str) -> None:
+        pass
+
+
+def stable_seed(*parts: object) -> int:
+    h = hashlib.sha256("\x1f".join(str(p) for p in parts).encode()).digest()
+    return int.from_bytes(h[:4], "big")
+
+
+@dataclass
+class CampaignResult:
+    champion: str
+    baseline: str
+    rounds: list[Round]
+    heldout: list[dict[str, Any]] = field(default_factory=list)
+    stopped: str | None = None
+
+
+class Campaign:
+    """Runs one campaign spec in its results directory.
+
+    Created by ``hevo run``; ``run()`` is idempotent: on an existing run directory it verifies the
+    spec is unchanged and resumes.
+    """
+
+    def __init__(self, spec: CampaignSpec, reporter: Reporter | None = None,
+                 reg: Registry | None = None, nodes: int | None = None) -> None:
+        self.spec = spec
+        self.reporter = reporter or NullReporter()
+        self.reg = reg or registry()
+        self.nodes = nodes if nodes is not None else spec.nodes
+        self.dir = spec.results_dir
+        self.train: CaseSet = spec.train_set()
+        self.heldout: CaseSet | None = spec.heldout_set()
+        self._evals: dict[str, Evaluation] = {}
+        self._stop_reason: str | None = None
+
+    # ------------------------------------------------------------------ setup
+    def _prepare(self) -> None:
+        self.dir.mkdir(parents=True, exist_ok=True)
+        resolved = dump_resolved(self.spec)
+        spec_file = self.dir / "spec.json"
+        if spec_file.exists():
+            old = json.loads(spec_file.read_text())
+            diffs = _diff(old, resolved, skip=MUTABLE_FIELDS)
+            if diffs:
+                raise ResumeError(
+                    f"{self.dir} holds a run of a different spec; changing the spec of an existing "
+                    "run is refused, since its rollouts and decisions would no longer match:\n"
+                    + "\n".join(f"  - {d}" for d in diffs[:20])
+                    + "\nfix: restore the spec, or set a new results_dir (and name) for a new "
+                    "campaign")
+        else:
+            atomic_write(spec_file, json.dumps(resolved, indent=2))
+        h = self.spec.harness
+        if not h.repo.exists():
+            assert h.init_from is not None  # the spec validator guarantees it
+            init_harness(h.repo, h.init_from)
+        self.repo = HarnessRepo(h.repo, self.spec.name)
+        self.journal = Journal(self.dir / "journal.jsonl")
+
+    @contextlib.contextmanager
+    def _lock(self) -> Iterator[None]:
+        self.dir.mkdir(parents=True, exist_ok=True)
+        with open(self.dir / ".lock", "w") as f:
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                raise ResumeError(f"{self.dir} is in use by another hevo process; wait for it or "
+                                  "stop it") from None
+            yield
+
+    # ------------------------------------------------------------------ plugins
+    def _components(self) -> dict[str, dict[str, Any]]:
+        return {k: self.spec.section(k) for k in ("simulator", "interface", "agent")}
+
+    def _build(self) -> None:
+        self.optimizer: Optimizer = self.reg.build("optimizer", self.spec.section("optimizer"))  # type: ignore[assignment]
+        self.selector: Selector = self.reg.build("selector", self.spec.section("selector"))  # type: ignore[assignment]
+        self.executor: Executor = self.reg.build("executor", self.spec.section("executor"))  # type: ignore[assignment]
+        agent_cls = self.reg.get("agent", self.spec.agent.type)
+        sec = self.spec.section("agent")
+        sec.pop("type")
+        self.agent_probe: TaskAgent = agent_cls(agent_cls.Config(**sec))  # type: ignore[assignment]
+
+    # ------------------------------------------------------------------ evaluation
+    def _worktree(self, sha: str) -> Path:
+        wt = self.dir / "worktrees" / sha[:12]
+        if wt.exists():
+            try:
+                if self.repo.head_of(wt) == sha and not self.repo.is_dirty(wt):
+                    return wt
+            except HarnessError:
+                pass
+        return self.repo.add_worktree(wt, sha)
+
+    def evaluate(self, sha: str, cases: CaseSet, label: str) -> Evaluation:
+        """Run ``cases`` under harness ``sha``; finished rollouts are loaded, never re-run."""
+        if label in self._evals:
+            return self._evals[label]
+        rdir = self.dir / "rollouts" / label
+        done: dict[str, Rollout] = {}
+        for c in cases.cases:
+            r = read_record(rdir / f"{c.slug}.json")
+            if r is not None and r.harness_commit == sha:
+                done[c.key] = r
+        logged = {(e["label"], e["case"]) for e in self.journal.events("rollout")}
+        if not self.journal_has("evaluation_started", label=label):
+            self.journal.append("evaluation_started", label=label, commit=sha,
+                                case_set=cases.name, n=len(cases))
+        for k, r in done.items():  # records written just before a crash
+            if (label, k) not in logged:
+                self._log_rollout(label, r)
+        todo = [c for c in cases.cases if c.key not in done]
+        self.reporter.evaluation_started(label, len(cases), len(done))
+        if todo:
+            self._check_budget()
+            wt = self._worktree(sha)
+            jobs = [self._job(c, sha, wt, label) for c in todo]
+
+            def on_done(r: Rollout) -> None:
+                done[r.case.key] = r
+                self._log_rollout(label, r)
+                self.reporter.rollout_finished(label, r)
+                self.reg.notify("hevo_rollout_finished", run_dir=str(self.dir), label=label,
+                                rollout=r)
+
+            self.executor.run(jobs, on_done, should_stop=self._should_stop)
+            if self._stop_reason:
+                raise BudgetExceeded(self._stop_reason)
+        ev = Evaluation(harness_commit=sha, case_set=cases.name,
+                        rollouts=tuple(done[c.key] for c in cases.cases))
+        if not self.journal_has("evaluation_finished", label=label):
+            self.journal.append("evaluation_finished", label=label, commit=sha,
+                                case_set=cases.name, successes=ev.successes, n=ev.n,
+                                usage=ev.usage.model_dump())
+        self._evals[label] = ev
+        self.reporter.evaluation_finished(label, ev)
+        self.reg.notify("hevo_evaluation_finished", run_dir=str(self.dir), label=label,
+                        evaluation=ev)
+        return ev
+
+    def _log_rollout(self, label: str, r: Rollout) -> None:
+        self.journal.append("rollout", label=label, case=r.case.key, success=r.success,
+                            exit_reason=r.exit_reason.value, attempts=r.attempts,
+                            wall_s=r.wall_s, cost_usd=r.usage.cost_usd,
+                            tokens=r.usage.total_tokens)
+
+    def _job(self, c: Case, sha: str, wt: Path, label: str) -> RolloutJob:
+        rdir = self.dir / "rollouts" / label
+        return RolloutJob(
+            case=c, harness_commit=sha, harness_dir=str(wt), run_dir=str(self.dir),
+            record_path=str(rdir / f"{c.slug}.json"), components=self._components(),
+            time_limit_s=self.spec.rollout.time_limit_s, max_turns=self.spec.rollout.max_turns,
+            seed=stable_seed(self.spec.seed, label, c.key), label=label,
+            max_frames=self.spec.rollout.max_frames, retries=self.spec.rollout.retries,
+        )
+
+    def journal_has(self, event: str, **match: Any) -> bool:
+        return any(all(r.get(k) == v for k, v in match.items()) for r in self.journal.events(event))
+
+    # ------------------------------------------------------------------ budget
+    def spent_usd(self) -> float:
+        total = sum(r.get("cost_usd", 0.0) for r in self.journal.events("rollout"))
+        total += sum(r.get("usage", {}).get("cost_usd", 0.0) for r in self.journal.events("proposal"))
+        return total
+
+    def _should_stop(self) -> bool:
+        b = self.spec.budget_usd
+        if b is not None and self.spent_usd() >= b:
+            self._stop_reason = (f"budget of ${b:.2f} reached (spent ${self.spent_usd():.2f}); "
+                                 "run again with a larger budget_usd to resume")
+        return self._stop_reason is not None
+
+    def _check_budget(self) -> None:
+        if self._should_stop():
+            raise BudgetExceeded(self._stop_reason or "budget reached")
+
+    # ------------------------------------------------------------------ the loop
+    def run(self) -> CampaignResult:
+        with self._lock():
+            self._prepare()
+            self._build()
+            try:
+                return self._run()
+            except BudgetExceeded as e:
+                self.journal.append("stopped", reason=str(e))
+                self.reporter.message(str(e))
+                return CampaignResult(champion=self._champion, baseline=self._baseline,
+                                      rounds=self._rounds, stopped=str(e))
+            finally:
+                close = getattr(self.executor, "close", None)
+                if close:
+                    close()
+                self.journal.close()
+
+    def _run(self) -> CampaignResult:
+        spec = self.spec
+        started = self.journal.last("campaign_started")
+        if started is None:
+            base = self.repo.resolve(spec.harness.ref)
+            self.journal.append("campaign_started", baseline=base, harness=str(spec.harness.repo),
+                                ref=spec.harness.ref, rounds=spec.rounds, b=len(self.train))
+            self.repo.set_ref(self.repo.ref("baseline"), base)
+            self.repo.set_ref(self.repo.ref("champion"), base)
+            self.repo.set_ref(self.repo.branch, base)
+        else:
+            base = started["baseline"]
+            self.reporter.message(f"resuming {self.dir} at journal record {len(self.journal.records)}")
+        self._baseline = base
+        self._rounds = [Round.model_validate(r["round"]) for r in self.journal.events("round")]
+        champion = base
+        for rnd in self._rounds:
+            if rnd.decision and rnd.decision.promote and rnd.challenger:
+                champion = rnd.challenger
+        self._champion = champion
+        champ_eval = self.evaluate(champion, self.train, self._label(champion, "train"))
+
+        for t in range(len(self._rounds) + 1, spec.rounds + 1):
+            rnd, champ_eval = self._round(t, champion, champ_eval)
+            self._rounds.append(rnd)
+            if rnd.decision and rnd.decision.promote and rnd.challenger:
+                champion = rnd.challenger
+                self._champion = champion
+                self.repo.set_ref(self.repo.ref("champion"), champion)
+                self.repo.set_ref(self.repo.branch, champion)
+            self.reporter.round_finished(rnd)
+            self.reg.notify("hevo_round_finished", run_dir=str(self.dir), round=rnd)
+
+        heldout = self._heldout(champion)
+        if not self.journal.last("campaign_finished"):
+            self.journal.append("campaign_finished", champion=champion, baseline=base,
+                                rounds=len(self._rounds))
+        self.reg.notify("hevo_campaign_finished", run_dir=str(self.dir), champion=champion)
+        self._cleanup_worktrees()
+        return CampaignResult(champion=champion, baseline=base, rounds=self._rounds,
+                              heldout=heldout)
+
+    def _label(self, sha: str, which: str) -> str:
+        return f"{which}-{sha[:12]}"
+
+    def _rejected_log(self) -> tuple[RejectedEntry, ...]:
+        out: list[RejectedEntry] = []
+        for g in self.journal.events("gate"):
+            if not g["passed"]:
+                out.append(RejectedEntry(round=g["round"], commit=g.get("commit"),
+                                         summary=g.get("summary", ""),
+                                         reason="gate: " + "; ".join(g["reasons"])[:500]))
+        for rnd in self._rounds:
+            if rnd.decision and not rnd.decision.promote:
+                out.append(RejectedEntry(round=rnd.index, commit=rnd.challenger,
+                                         summary=rnd.summary, reason=rnd.decision.reason,
+                                         successes=rnd.challenger_successes,
+                                         champion_successes=rnd.champion_successes))
+        return tuple(sorted(out, key=lambda e: e.round))
+
+    def _round(self, t: int, champion: str, champ_eval: Evaluation) -> tuple[Round, Evaluation]:
+        spec = self.spec
+        rdir = self.dir / "rounds" / f"r{t:03d}"
+        evidence_dir = rdir / "evidence"
+        if not (evidence_dir / "manifest.json").exists():
+            build_evidence(champ_eval, self.dir, evidence_dir)
+
+        # ---- propose + gate (resumable per attempt)
+        gates = [g for g in self.journal.events("gate") if g["round"] == t]
+        passed = next((g for g in gates if g["passed"]), None)
+        usage = Usage()
+        for p in self.journal.events("proposal"):
+            if p["round"] == t:
+                usage = usage + Usage.model_validate(p.get("usage", {}))
+        challenger: str | None = passed["commit"] if passed else None
+        summary = passed.get("summary", "") if passed else ""
+        gate: GateResult | None = GateResult.model_validate(passed["result"]) if passed else None
+        attempts = len(gates)
+        if passed is None:
+            wt = self.dir / "worktrees" / f"challenger-r{t:03d}"
+            start = champion
+            repair: tuple[str, ...] = ()
+            if gates:  # resume a repair: the failed commit is kept under refs/hevo/.../attempts
+                last = gates[-1]
+                start = last.get("commit") or champion
+                repair = tuple(last["reasons"])
+            self.repo.add_worktree(wt, start)
+            max_attempts = 1 + spec.gate.repair_tries
+            while attempts < max_attempts:
+                attempts += 1
+                request = ProposalRequest(
+                    round=t, attempt=attempts, worktree=wt, champion=champion,
+                    evidence_dir=evidence_dir, rejected=self._rejected_log(),
+                    protected_paths=tuple(spec.protected_paths),
+                    seed=stable_seed(spec.seed, "optimizer", t, attempts), repair=repair,
+                    transcript_dir=rdir / "optimizer",
+                )
+                self.reporter.message(f"round {t}: optimizer {spec.optimizer.type} proposing "
+                                      f"(attempt {attempts}/{max_attempts})")
+                try:
+                    proposal = self.optimizer.propose(request)
+                    p_usage, p_msg, p_err = proposal.usage, proposal.message, None
+                except (GateError, Exception) as e:  # an optimizer crash is a failed attempt
+                    p_usage, p_msg, p_err = Usage(), "", f"{type(e).__name__}: {e}"
+                usage = usage + p_usage
+                head = self.repo.head_of(wt)
+                self.journal.append("proposal", round=t, attempt=attempts,
+                                    commit=head if head != champion else None,
+                                    message=p_msg[:4000], usage=p_usage.model_dump(), error=p_err)
+                if p_err:
+                    result = GateResult(passed=False, failures=("no_commit",),
+                                        reasons=(f"the optimizer failed: {p_err}",))
+                else:
+                    result = gate_check(self.repo, champion, wt, tuple(spec.protected_paths),
+                                        run_tests=spec.gate.run_tests,
+                                        test_timeout_s=spec.gate.test_timeout_s)
+                commit = head if head != champion else None
+                subj = self.repo.subject(commit) if commit else ""
+                if commit:
+                    self.repo.set_ref(self.repo.ref("attempts", f"r{t:03d}-a{attempts}"), commit)
+                self.journal.append("gate", round=t, attempt=attempts, commit=commit,
+                                    passed=result.passed, failures=list(result.failures),
+                                    reasons=list(result.reasons), summary=subj,
+                                    result=result.model_dump(mode="json"))
+                gate = result
+                if result.passed:
+                    challenger, summary = commit, subj
+                    break
+                self.reporter.message(f"round {t}: gate rejected attempt {attempts}: "
+                                      + "; ".join(result.reasons)[:300])
+                repair = result.reasons
+            self.repo.remove_worktree(wt)
+
+        assert gate is not None
+        if challenger is None:
+            last_commit = gates[-1].get("commit") if gates else None
+            rnd = Round(index=t, champion=champion, challenger=None, gate=gate, attempts=attempts,
+                        champion_successes=champ_eval.successes, challenger_successes=None,
+                        decision=Decision(promote=False, reason="no challenger passed the gate "
+                                          f"in {attempts} attempt(s)"),
+                        summary=summary, usage=usage)
+            if last_commit:
+                self.repo.set_ref(self.repo.ref("rejected", f"r{t:03d}"), last_commit)
+            self.journal.append("round", round=rnd.model_dump(mode="json"))
+            return rnd, champ_eval
+
+        self.repo.set_ref(self.repo.ref("challenger", f"r{t:03d}"), challenger)
+        ch_eval = self.evaluate(challenger, self.train, self._label(challenger, "train"))
+        decision = self.selector.decide(champ_eval, ch_eval)
+        if not decision.promote:
+            self.repo.set_ref(self.repo.ref("rejected", f"r{t:03d}"), challenger)
+        rnd = Round(index=t, champion=champion, challenger=challenger, gate=gate,
+                    attempts=attempts, champion_successes=champ_eval.successes,
+                    challenger_successes=ch_eval.successes, decision=decision, summary=summary,
+                    usage=usage)
+        self.journal.append("round", round=rnd.model_dump(mode="json"))
+        return rnd, (ch_eval if decision.promote else champ_eval)
+
+    # ------------------------------------------------------------------ held-out
+    def node_commits(self, champion: str, k: int) -> list[tuple[str, str]]:
+        """The final champion plus k-1 other challengers spread evenly over the rounds."""
+        nodes = [("final champion", champion)]
+        others = [(r.index, r.challenger, bool(r.decision and r.decision.promote))
+                  for r in self._rounds if r.challenger and r.challenger != champion]
+        if k > 1 and others:
+            want = min(k - 1, len(others))
+            step = len(others) / want
+            picks = [others[min(len(others) - 1, int(i * step + step / 2))] for i in range(want)]
+            for idx, sha, promoted in picks:
+                nodes.append((f"r{idx} {'promoted' if promoted else 'rejected'}", sha))
+        return nodes
+
+    def _heldout(self, champion: str) -> list[dict[str, Any]]:
+        if self.heldout is None:
+            return []
+        out = []
+        for name, sha in self.node_commits(champion, self.nodes):
+            ev = self.evaluate(sha, self.heldout, self._label(sha, "heldout"))
+            if not self.journal_has("heldout", commit=sha):
+                self.journal.append("heldout", node=name, commit=sha, successes=ev.successes,
+                                    n=ev.n)
+            out.append({"node": name, "commit": sha, "successes": ev.successes, "n": ev.n})
+        return out
+
+    def _cleanup_worktrees(self) -> None:
+        wdir = self.dir / "worktrees"
+        if wdir.exists():
+            for wt in wdir.iterdir():
+                self.repo.remove_worktree(wt)
+            shutil.rmtree(wdir, ignore_errors=True)
+
+
+def _diff(old: Any, new: Any, skip: tuple[str, ...] = (), path: str = "") -> list[str]:
+    if isinstance(old, dict) and isinstance(new, dict):
+        out = []
+        for k in sorted(set(old) | set(new)):
+            if not path and k in skip:
+                continue
+            p = f"{path}.{k}" if path else k
+            if k not in old:
+                out.append(f"{p}: added ({json.dumps(new[k])})")
+            elif k not in new:
+                out.append(f"{p}: removed (was {json.dumps(old[k])})")
+            else:
+                out += _diff(old[k], new[k], skip, p)
+        return out
+    if old != new:
+        return [f"{path}: {json.dumps(old)} -> {json.dumps(new)}"]
+    return []

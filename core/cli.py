@@ -1,0 +1,168 @@
+"""The ``hevo`` command. Start-up imports nothing heavy: each command imports what it needs."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="hevo",
+        description="Evolve the harness of visual-interface robot agents.",
+    )
+    p.add_argument("--version", action="version", version="hevo 0.1.0")
+    sub = p.add_subparsers(dest="cmd", metavar="COMMAND")
+
+    r = sub.add_parser("run", help="run (or resume) a campaign spec")
+    r.add_argument("spec", type=Path)
+    r.add_argument("--nodes", type=int, default=None,
+                   help="held-out nodes: the final champion plus K-1 challengers over the rounds")
+    r.add_argument("--live", action="store_true", help="print a live-view URL per rollout "
+                   "(interfaces that offer one)")
+
+    v = sub.add_parser("validate", help="check a spec without running anything")
+    v.add_argument("spec", type=Path)
+
+    s = sub.add_parser("status", help="rounds, decisions and rollouts of a run directory")
+    s.add_argument("run_dir", type=Path)
+    s.add_argument("--json", action="store_true", help="machine-readable output")
+
+    sub.add_parser("plugins", help="installed plugins: kind, name, distribution, version")
+    sub.add_parser("schema", help="JSON Schema of a campaign spec with the installed plugins")
+
+    i = sub.add_parser("init", help="create a harness repository from a shipped harness")
+    i.add_argument("dir", type=Path)
+    i.add_argument("--from", dest="template", default="baseline",
+                   help="shipped harness name or a harness folder (default: baseline)")
+
+    rep = sub.add_parser("report", help="tables and plots of one or more run directories")
+    rep.add_argument("run_dirs", type=Path, nargs="+")
+    rep.add_argument("--out", type=Path, default=None,
+                     help="where to write (default: RUN_DIR/report/, or ./report for several)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    if args.cmd is None:
+        _parser().print_help()
+        return 0
+    from .errors import HevoError
+
+    try:
+        return int(_COMMANDS[args.cmd](args) or 0)
+    except HevoError as e:
+        from rich.console import Console
+
+        Console(stderr=True, highlight=False).print(f"[bold red]error:[/] {e}", markup=True,
+                                                    soft_wrap=True)
+        return e.exit_code
+    except KeyboardInterrupt:
+        print("\ninterrupted; run the same command again to resume", file=sys.stderr)
+        return 130
+
+
+# --------------------------------------------------------------------------- commands
+
+
+def cmd_validate(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from .spec import load_spec
+
+    spec = load_spec(args.spec)
+    c = Console(highlight=False)
+    ho = spec.heldout_set()
+    c.print(f"[green]ok[/]: {args.spec} — campaign [bold]{spec.name}[/], {spec.rounds} rounds, "
+            f"B={len(spec.train_set())} train cases"
+            + (f", {len(ho)} held-out" if ho else "") + "; "
+            + ", ".join(f"{k}={spec.section(k)['type']}" for k in
+                        ("simulator", "interface", "agent", "optimizer", "selector", "executor")))
+    return 0
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from .campaign import Campaign
+    from .progress import RichReporter
+    from .spec import load_spec
+
+    spec = load_spec(args.spec)
+    console = Console(highlight=False)
+    console.print(f"campaign [bold]{spec.name}[/]: {spec.rounds} rounds, B={len(spec.train_set())}"
+                  f", selector {spec.selector.type}, results in {spec.results_dir}")
+    with RichReporter(console) as rep:
+        result = Campaign(spec, reporter=rep, nodes=args.nodes).run()
+    if result.stopped:
+        console.print(f"[yellow]stopped:[/] {result.stopped}")
+        return 3
+    from .status import print_status
+
+    print_status(spec.results_dir, console)
+    console.print(f"next: [bold]hevo report {spec.results_dir}[/]")
+    return 0
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    from .status import load_status, print_status
+
+    if args.json:
+        print(json.dumps(load_status(args.run_dir), indent=2))
+    else:
+        print_status(args.run_dir)
+    return 0
+
+
+def cmd_plugins(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    from .plugins import KIND_LABEL, registry
+
+    t = Table("kind", "name", "distribution", "version", "source")
+    for info in registry().all():
+        t.add_row(KIND_LABEL.get(info.kind, info.kind), info.name, info.distribution,
+                  info.version, info.source)
+    Console().print(t)
+    return 0
+
+
+def cmd_schema(args: argparse.Namespace) -> int:
+    from .schema import spec_schema
+
+    print(json.dumps(spec_schema(), indent=2))
+    return 0
+
+
+def cmd_init(args: argparse.Namespace) -> int:
+    from .harness import init_harness
+
+    sha = init_harness(args.dir, args.template)
+    print(f"initialised harness repository {args.dir} ({args.template}) at {sha[:12]}")
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from .report import report
+
+    report(args.run_dirs, args.out)
+    return 0
+
+
+_COMMANDS: dict[str, Any] = {
+    "run": cmd_run,
+    "validate": cmd_validate,
+    "status": cmd_status,
+    "plugins": cmd_plugins,
+    "schema": cmd_schema,
+    "init": cmd_init,
+    "report": cmd_report,
+}
+
+if __name__ == "__main__":
+    sys.exit(main())
