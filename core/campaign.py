@@ -11,6 +11,8 @@ import fcntl
 import hashlib
 import json
 import shutil
+import time
+from collections import defaultdict
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -98,6 +100,7 @@ class Campaign:
         self.heldout: CaseSet | None = spec.heldout_set()
         self._evals: dict[str, Evaluation] = {}
         self._stop_reason: str | None = None
+        self._timing: defaultdict[str, float] = defaultdict(float)
 
     # ------------------------------------------------------------------ setup
     def _prepare(self) -> None:
@@ -189,7 +192,9 @@ class Campaign:
                 self.reg.notify("hevo_rollout_finished", run_dir=str(self.dir), label=label,
                                 rollout=r)
 
+            t_exec = time.monotonic()
             self.executor.run(jobs, on_done, should_stop=self._should_stop)
+            self._timing["rollouts_s"] += time.monotonic() - t_exec
             if self._stop_reason:
                 raise BudgetExceeded(self._stop_reason)
         ev = Evaluation(harness_commit=sha, case_set=cases.name,
@@ -320,10 +325,14 @@ class Campaign:
 
     def _round(self, t: int, champion: str, champ_eval: Evaluation) -> tuple[Round, Evaluation]:
         spec = self.spec
+        self._timing.clear()
+        t_round = time.monotonic()
         rdir = self.dir / "rounds" / f"r{t:03d}"
         evidence_dir = rdir / "evidence"
         if not (evidence_dir / "manifest.json").exists():
+            t_ev = time.monotonic()
             build_evidence(champ_eval, self.dir, evidence_dir)
+            self._timing["evidence_s"] += time.monotonic() - t_ev
 
         # ---- propose + gate (resumable per attempt)
         gates = [g for g in self.journal.events("gate") if g["round"] == t]
@@ -357,11 +366,13 @@ class Campaign:
                 )
                 self.reporter.message(f"round {t}: optimizer {spec.optimizer.type} proposing "
                                       f"(attempt {attempts}/{max_attempts})")
+                t_prop = time.monotonic()
                 try:
                     proposal = self.optimizer.propose(request)
                     p_usage, p_msg, p_err = proposal.usage, proposal.message, None
                 except (GateError, Exception) as e:  # an optimizer crash is a failed attempt
                     p_usage, p_msg, p_err = Usage(), "", f"{type(e).__name__}: {e}"
+                self._timing["propose_s"] += time.monotonic() - t_prop
                 usage = usage + p_usage
                 head = self.repo.head_of(wt)
                 self.journal.append("proposal", round=t, attempt=attempts,
@@ -374,6 +385,7 @@ class Campaign:
                     result = gate_check(self.repo, champion, wt, tuple(spec.protected_paths),
                                         run_tests=spec.gate.run_tests,
                                         test_timeout_s=spec.gate.test_timeout_s)
+                    self._timing["gate_s"] += result.wall_s
                 commit = head if head != champion else None
                 subj = self.repo.subject(commit) if commit else ""
                 if commit:
@@ -401,7 +413,8 @@ class Campaign:
                         summary=summary, usage=usage)
             if last_commit:
                 self.repo.set_ref(self.repo.ref("rejected", f"r{t:03d}"), last_commit)
-            self.journal.append("round", round=rnd.model_dump(mode="json"))
+            self.journal.append("round", round=rnd.model_dump(mode="json"),
+                                timings=self._timings(t_round))
             return rnd, champ_eval
 
         self.repo.set_ref(self.repo.ref("challenger", f"r{t:03d}"), challenger)
@@ -413,8 +426,19 @@ class Campaign:
                     attempts=attempts, champion_successes=champ_eval.successes,
                     challenger_successes=ch_eval.successes, decision=decision, summary=summary,
                     usage=usage)
-        self.journal.append("round", round=rnd.model_dump(mode="json"))
+        self.journal.append("round", round=rnd.model_dump(mode="json"),
+                            timings=self._timings(t_round))
         return rnd, (ch_eval if decision.promote else champ_eval)
+
+    def _timings(self, t_round: float) -> dict[str, float]:
+        """Where the round's wall time went; ``control_s`` is hevo's own share (everything but
+        rollouts, the optimizer and the harness's tests in the gate)."""
+        total = time.monotonic() - t_round
+        out = {k: round(v, 4) for k, v in self._timing.items()}
+        out["total_s"] = round(total, 4)
+        out["control_s"] = round(total - self._timing["rollouts_s"] - self._timing["propose_s"]
+                                 - self._timing["gate_s"], 4)
+        return out
 
     # ------------------------------------------------------------------ held-out
     def node_commits(self, champion: str, k: int) -> list[tuple[str, str]]:
