@@ -230,8 +230,9 @@ class Campaign:
 
     # ------------------------------------------------------------------ budget
     def spent_usd(self) -> float:
-        total = sum(r.get("cost_usd", 0.0) for r in self.journal.events("rollout"))
-        total += sum(r.get("usage", {}).get("cost_usd", 0.0) for r in self.journal.events("proposal"))
+        total = sum(float(r.get("cost_usd", 0.0)) for r in self.journal.events("rollout"))
+        total += sum(float(r.get("usage", {}).get("cost_usd", 0.0))
+                     for r in self.journal.events("proposal"))
         return total
 
     def _should_stop(self) -> bool:

@@ -156,7 +156,7 @@ class Simulator(Plugin):
         """Build the world for ``case``: the same case gives the same initial state in any process.
         Called by the rollout runner once per rollout."""
 
-    def close(self) -> None:  # noqa: B027 - optional hook
+    def close(self) -> None:
         """Called when the worker process that owns this simulator ends."""
 
 
@@ -279,7 +279,7 @@ class Interface(Plugin):
     def open(self, scene: Scene) -> Controls:
         """Called by the rollout runner once per rollout, after :meth:`Simulator.open`."""
 
-    def close(self) -> None:  # noqa: B027 - optional hook
+    def close(self) -> None:
         """Called when the worker process ends (a browser shared across rollouts closes here)."""
 
 

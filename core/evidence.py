@@ -120,7 +120,7 @@ def build_evidence(evaluation: Evaluation, run_dir: Path, out: Path) -> dict[str
     if out.exists():
         shutil.rmtree(out)
     (out / "cases").mkdir(parents=True)
-    cases = []
+    cases: list[dict[str, Any]] = []
     counts: Counter[str] = Counter()
     for r in evaluation.rollouts:
         sigs = signatures(r)

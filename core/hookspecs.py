@@ -17,31 +17,37 @@ hookimpl = pluggy.HookimplMarker("hevo")
 @hookspec
 def hevo_register_simulators() -> list[type[Any]]:
     """Return Simulator classes."""
+    raise NotImplementedError
 
 
 @hookspec
 def hevo_register_interfaces() -> list[type[Any]]:
     """Return Interface classes."""
+    raise NotImplementedError
 
 
 @hookspec
 def hevo_register_agents() -> list[type[Any]]:
     """Return TaskAgent classes."""
+    raise NotImplementedError
 
 
 @hookspec
 def hevo_register_optimizers() -> list[type[Any]]:
     """Return Optimizer classes."""
+    raise NotImplementedError
 
 
 @hookspec
 def hevo_register_selectors() -> list[type[Any]]:
     """Return Selector classes."""
+    raise NotImplementedError
 
 
 @hookspec
 def hevo_register_executors() -> list[type[Any]]:
     """Return Executor classes."""
+    raise NotImplementedError
 
 
 @hookspec

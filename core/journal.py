@@ -80,10 +80,7 @@ class Journal:
         return [r for r in self.records if r["event"] == name]
 
     def last(self, name: str) -> dict[str, Any] | None:
-        for r in reversed(self.records):
-            if r["event"] == name:
-                return r
-        return None
+        return next((r for r in reversed(self.records) if r["event"] == name), None)
 
     def close(self) -> None:
         try:

@@ -121,9 +121,11 @@ def plot(statuses: list[dict[str, Any]], out: Path) -> None:
         rj = [(r["round"], 100 * r["challenger_successes"] / b) for r in st["rounds"]
               if not r["promoted"] and r["challenger_successes"] is not None]
         if pr:
-            ax.scatter(*zip(*pr, strict=True), marker="^", s=60, color=col, zorder=3)
+            ax.scatter([x for x, _ in pr], [y for _, y in pr], marker="^", s=60, color=col,
+                       zorder=3)
         if rj:
-            ax.scatter(*zip(*rj, strict=True), marker="x", s=40, color=col, alpha=0.7, zorder=3)
+            ax.scatter([x for x, _ in rj], [y for _, y in rj], marker="x", s=40, color=col,
+                       alpha=0.7, zorder=3)
     ax.scatter([], [], marker="^", color="k", label="promoted challenger")
     ax.scatter([], [], marker="x", color="k", label="rejected challenger")
     ax.plot([], [], ls=":", color="k", label="baseline")

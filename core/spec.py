@@ -259,8 +259,11 @@ def load_spec(path: Path, registry: Any | None = None) -> CampaignSpec:
             problems.append(f"{which}: {msg.removeprefix('Value error, ')}; fix: list each case "
                             "once, as TASK:SEED")
     if "simulator" in configs:
+        from .contracts import Simulator
+
         simcls = reg.get("simulator", spec.simulator.type)
         try:
+            assert issubclass(simcls, Simulator)
             tasks = set(simcls.task_names(configs["simulator"]))
         except Exception as e:
             problems.append(f"simulator: cannot list its tasks: {e}")

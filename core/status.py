@@ -80,9 +80,9 @@ def print_status(run_dir: Path, console: Any = None) -> None:
     for r in st["rounds"]:
         dec = "[green]promoted[/]" if r["promoted"] else (
             "[red]gate[/]" if r["challenger"] is None else "[yellow]rejected[/]")
+        chall = "-" if r["challenger_successes"] is None else str(r["challenger_successes"])
         t.add_row(str(r["round"]), r["champion"][:10], (r["challenger"] or "-")[:10],
-                  str(r["champion_successes"]), "-" if r["challenger_successes"] is None else str(r["challenger_successes"]), dec,
-                  r["summary"][:60])
+                  str(r["champion_successes"]), chall, dec, r["summary"][:60])
     c.print(t)
     for h in st["heldout"]:
         c.print(f"held-out {h['node']} {h['commit'][:10]}: {h['successes']}/{h['n']}")

@@ -15,12 +15,9 @@ import time
 import zlib
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import yaml
-from pydantic import Field
-
 from hevo.core import (
     AgentSession,
     Case,
@@ -39,6 +36,7 @@ from hevo.core import (
     TaskAgent,
     TaskInfo,
 )
+from pydantic import Field
 
 TABLE_Z = 0.8
 

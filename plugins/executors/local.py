@@ -18,9 +18,8 @@ from multiprocessing.connection import Connection, wait
 from pathlib import Path
 from typing import Any
 
-from pydantic import Field
-
 from hevo.core import Executor, ExitReason, PluginConfig, Rollout, RolloutJob
+from pydantic import Field
 
 
 def _orphan_watch(parent: int) -> None:

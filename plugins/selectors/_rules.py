@@ -2,9 +2,8 @@ from __future__ import annotations
 
 from math import comb
 
-from pydantic import Field
-
 from hevo.core import Decision, Evaluation, PluginConfig, Selector
+from pydantic import Field
 
 
 def _check_same_cases(champion: Evaluation, challenger: Evaluation) -> None:
@@ -32,7 +31,7 @@ def sign_test_p(wins: int, losses: int) -> float:
     n = wins + losses
     if n == 0:
         return 1.0
-    return sum(comb(n, k) for k in range(wins, n + 1)) / 2**n
+    return float(sum(comb(n, k) for k in range(wins, n + 1)) / 2**n)
 
 
 class Unconditional(Selector):
