@@ -21,8 +21,6 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("spec", type=Path)
     r.add_argument("--nodes", type=int, default=None,
                    help="held-out nodes: the final champion plus K-1 challengers over the rounds")
-    r.add_argument("--live", action="store_true", help="print a live-view URL per rollout "
-                   "(interfaces that offer one)")
 
     v = sub.add_parser("validate", help="check a spec without running anything")
     v.add_argument("spec", type=Path)

@@ -1,0 +1,145 @@
+"""The harness's tools over MCP: the same definitions the scripted agent calls in-process.
+
+The rollout process keeps the simulator (and its GL context) on its own thread: the MCP server's
+event loop runs on a background thread and hands each ``tools/call`` to the thread that calls
+:meth:`ToolBridge.pump`. Schemas come from the tools' signatures and docstrings; pictures become
+MCP image content; a tool error is an MCP error result and the rollout goes on.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import queue
+import socket
+import threading
+from concurrent.futures import Future
+from typing import Any
+
+from .session import AgentSession
+from .tools import ToolResult
+
+MIME = {"png": "image/png", "jpg": "image/jpeg", "jpeg": "image/jpeg", "webp": "image/webp"}
+
+
+def to_mcp_result(res: ToolResult) -> Any:
+    import mcp_types as types
+
+    content: list[Any] = [types.TextContent(text=res.text)]
+    for im in res.images:
+        content.append(types.ImageContent(data=base64.b64encode(im.data).decode(),
+                                          mime_type=MIME.get(im.format, "image/png")))
+    return types.CallToolResult(content=content, structured_content=res.data or None,
+                                is_error=res.is_error)
+
+
+def mcp_tools(session: AgentSession) -> list[Any]:
+    import mcp_types as types
+
+    return [types.Tool(name=t.name, description=t.description, input_schema=t.input_schema)
+            for t in session.toolbox]
+
+
+class ToolBridge:
+    """Serve ``session``'s tools; execute calls on the thread that pumps."""
+
+    def __init__(self, session: AgentSession, name: str = "hevo") -> None:
+        self.session = session
+        self.name = name
+        self._calls: queue.Queue[tuple[str, dict[str, Any], Future[ToolResult]]] = queue.Queue()
+        self._thread: threading.Thread | None = None
+        self._server: Any = None
+        self.url: str | None = None
+        self.calls_served = 0
+
+    def _mcp_server(self, inline: bool) -> Any:
+        import mcp_types as types
+        from mcp.server.lowlevel import Server
+
+        async def list_tools(ctx: Any, params: Any) -> Any:
+            return types.ListToolsResult(tools=mcp_tools(self.session))
+
+        async def call_tool(ctx: Any, params: Any) -> Any:
+            args = dict(params.arguments or {})
+            if inline:
+                res = self.session.call(params.name, args)
+            else:
+                fut: Future[ToolResult] = Future()
+                self._calls.put((params.name, args, fut))
+                res = await asyncio.wrap_future(fut)
+            self.calls_served += 1
+            return to_mcp_result(res)
+
+        return Server(self.name, version="0.1.0", on_list_tools=list_tools,
+                      on_call_tool=call_tool,
+                      instructions=self.session.system_prompt[:4000] or None)
+
+    # ------------------------------------------------------------------ streamable HTTP
+    def serve_http(self, host: str = "127.0.0.1") -> str:
+        """Start serving on a free loopback port; returns the endpoint URL (``.../mcp``)."""
+        import uvicorn
+
+        app = self._mcp_server(inline=False).streamable_http_app(host=host)
+        sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind((host, 0))
+        port = sock.getsockname()[1]
+        config = uvicorn.Config(app, log_level="warning", lifespan="on")
+        server = uvicorn.Server(config)
+        self._server = server
+        started = threading.Event()
+
+        def run() -> None:
+            async def main() -> None:
+                task = asyncio.create_task(server.serve(sockets=[sock]))
+                while not server.started and not task.done():
+                    await asyncio.sleep(0.01)
+                started.set()
+                await task
+
+            asyncio.run(main())
+
+        self._thread = threading.Thread(target=run, name="hevo-mcp", daemon=True)
+        self._thread.start()
+        if not started.wait(15):
+            raise RuntimeError("the MCP server did not start within 15 s")
+        self.url = f"http://{host}:{port}/mcp"
+        return self.url
+
+    def pump(self, timeout: float = 0.1) -> bool:
+        """Execute at most one pending tool call on this thread. True if one ran."""
+        try:
+            name, args, fut = self._calls.get(timeout=timeout)
+        except queue.Empty:
+            return False
+        try:
+            fut.set_result(self.session.call(name, args))
+        except BaseException as e:  # the session already turns tool errors into results
+            fut.set_exception(e)
+        return True
+
+    def stop(self) -> None:
+        if self._server is not None:
+            self._server.should_exit = True
+        if self._thread is not None:
+            self._thread.join(5)
+        # fail calls still waiting, so no client hangs on a dead rollout
+        while True:
+            try:
+                _, _, fut = self._calls.get_nowait()
+            except queue.Empty:
+                break
+            fut.set_result(ToolResult(text="the rollout has ended", is_error=True, done=True))
+
+    # ------------------------------------------------------------------ stdio
+    def serve_stdio(self) -> None:
+        """Serve over this process's stdin/stdout until the client closes (calls run inline)."""
+        from mcp.server.stdio import stdio_server
+
+        server = self._mcp_server(inline=True)
+
+        async def main() -> None:
+            async with stdio_server() as (read, write):
+                await server.run(read, write, server.create_initialization_options())
+
+        asyncio.run(main())
