@@ -264,7 +264,7 @@ def load_spec(path: Path, registry: Any | None = None) -> CampaignSpec:
         simcls = reg.get("simulator", spec.simulator.type)
         try:
             assert issubclass(simcls, Simulator)
-            tasks = set(simcls.task_names(configs["simulator"]))
+            tasks = set(simcls.task_names(configs["simulator"]))  # type: ignore[union-attr]
         except Exception as e:
             problems.append(f"simulator: cannot list its tasks: {e}")
             tasks = set()
