@@ -40,7 +40,7 @@ from .rollout import read_record
 from .spec import CampaignSpec, dump_resolved
 
 #: spec fields that may change between runs of one campaign
-MUTABLE_FIELDS = ("nodes", "budget_usd")
+MUTABLE_FIELDS = ("nodes", "budget_usd", "prices")
 
 
 class Reporter(Protocol):
@@ -193,7 +193,7 @@ class Campaign:
                                 rollout=r)
 
             t_exec = time.monotonic()
-            self.executor.run(jobs, on_done, should_stop=self._should_stop)
+            self.executor.run(jobs, on_done, should_drain=self._over_budget)
             self._timing["rollouts_s"] += time.monotonic() - t_exec
             if self._stop_reason:
                 raise BudgetExceeded(self._stop_reason)
@@ -212,7 +212,7 @@ class Campaign:
     def _log_rollout(self, label: str, r: Rollout) -> None:
         self.journal.append("rollout", label=label, case=r.case.key, success=r.success,
                             exit_reason=r.exit_reason.value, attempts=r.attempts,
-                            wall_s=r.wall_s, cost_usd=r.usage.cost_usd,
+                            wall_s=r.wall_s, cost_usd=round(self.spec.cost(r.usage, "agent"), 6),
                             tokens=r.usage.total_tokens)
 
     def _job(self, c: Case, sha: str, wt: Path, label: str) -> RolloutJob:
@@ -231,19 +231,26 @@ class Campaign:
     # ------------------------------------------------------------------ budget
     def spent_usd(self) -> float:
         total = sum(float(r.get("cost_usd", 0.0)) for r in self.journal.events("rollout"))
-        total += sum(float(r.get("usage", {}).get("cost_usd", 0.0))
-                     for r in self.journal.events("proposal"))
+        total += sum(float(r.get("cost_usd", 0.0)) for r in self.journal.events("proposal"))
         return total
 
-    def _should_stop(self) -> bool:
+    def _over_budget(self) -> bool:
+        """True when the next rollout would take spending past the budget (estimated by the
+        mean cost of the rollouts so far)."""
         b = self.spec.budget_usd
-        if b is not None and self.spent_usd() >= b:
-            self._stop_reason = (f"budget of ${b:.2f} reached (spent ${self.spent_usd():.2f}); "
-                                 "run again with a larger budget_usd to resume")
+        if b is None:
+            return False
+        costs = [float(r.get("cost_usd", 0.0)) for r in self.journal.events("rollout")]
+        spent = self.spent_usd()
+        nxt = sum(costs) / len(costs) if costs else 0.0
+        if spent + nxt > b:
+            self._stop_reason = (f"budget of ${b:.2f} would be exceeded (spent ${spent:.4f}, next "
+                                 f"rollout about ${nxt:.4f}); run again with a larger budget_usd "
+                                 "to resume")
         return self._stop_reason is not None
 
     def _check_budget(self) -> None:
-        if self._should_stop():
+        if self._over_budget():
             raise BudgetExceeded(self._stop_reason or "budget reached")
 
     # ------------------------------------------------------------------ the loop
@@ -378,7 +385,8 @@ class Campaign:
                 head = self.repo.head_of(wt)
                 self.journal.append("proposal", round=t, attempt=attempts,
                                     commit=head if head != champion else None,
-                                    message=p_msg[:4000], usage=p_usage.model_dump(), error=p_err)
+                                    message=p_msg[:4000], usage=p_usage.model_dump(), error=p_err,
+                                    cost_usd=round(spec.cost(p_usage, "optimizer"), 6))
                 if p_err:
                     result = GateResult(passed=False, failures=("no_commit",),
                                         reasons=(f"the optimizer failed: {p_err}",))

@@ -378,13 +378,16 @@ class Executor(Plugin):
 
     @abc.abstractmethod
     def run(self, jobs: Sequence[RolloutJob], on_done: Callable[[Rollout], None],
-            should_stop: Callable[[], bool] | None = None) -> list[Rollout]:
+            should_stop: Callable[[], bool] | None = None,
+            should_drain: Callable[[], bool] | None = None) -> list[Rollout]:
         """Run every job; call ``on_done`` in the driver as each rollout finishes.
 
         Called by the loop once per evaluation with the rollouts not yet recorded. A rollout that
         passes its time limit ends with ``time_limit``; a worker crash is retried (bounded) and
         then ends with ``infra_error``; one rollout's crash never ends the evaluation. When
-        ``should_stop()`` turns true, cancel what is queued or running and return.
+        ``should_stop()`` turns true, cancel what is queued or running and return (the decision
+        is settled). When ``should_drain()`` turns true, start nothing new, let running rollouts
+        finish, and return (the budget is spent).
         """
 
 

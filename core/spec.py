@@ -92,6 +92,22 @@ class GateSection(_Strict):
     run_tests: bool = Field(True, description="Run the harness's own tests in the gate.")
 
 
+class ModelPrice(_Strict):
+    """USD per million tokens for one model."""
+
+    input_per_mtok: float = Field(ge=0, description="Input (prompt) tokens.")
+    cached_input_per_mtok: float | None = Field(None, ge=0, description="Cached input tokens "
+                                                "(default: the input price).")
+    output_per_mtok: float = Field(ge=0, description="Output tokens (reasoning included).")
+
+    def cost(self, usage: Any) -> float:
+        cached = usage.cached_input_tokens
+        cached_price = (self.cached_input_per_mtok if self.cached_input_per_mtok is not None
+                        else self.input_per_mtok)
+        return ((usage.input_tokens - cached) * self.input_per_mtok + cached * cached_price
+                + usage.output_tokens * self.output_per_mtok) / 1e6
+
+
 class CampaignSpec(_Strict):
     name: str = Field(description="Campaign name: names the branch, refs and results.")
     seed: int = Field(0, ge=0, description="Seed of the optimizer and agent noise.")
@@ -114,6 +130,16 @@ class CampaignSpec(_Strict):
     results_dir: Path = Field(description="Where the run lives (relative to the spec).")
     budget_usd: float | None = Field(None, ge=0, description="Stop between rollouts before "
                                      "spending more than this (task + optimizer agents).")
+    prices: dict[str, ModelPrice] = Field(default_factory=dict, description="Price table: "
+                                          "model name -> USD per million tokens.")
+
+    def cost(self, usage: Any, section: str) -> float:
+        """Cost of ``usage`` by the model of plugin ``section`` (0 when it has no price)."""
+        if usage.cost_usd:
+            return float(usage.cost_usd)
+        model = (getattr(self, section).model_extra or {}).get("model")
+        price = self.prices.get(str(model)) if model is not None else None
+        return price.cost(usage) if price else 0.0
 
     @field_validator("name")
     @classmethod

@@ -94,7 +94,8 @@ class LocalExecutor(Executor):
         slot.conn.close()
 
     def run(self, jobs: Sequence[RolloutJob], on_done: Callable[[Rollout], None],
-            should_stop: Callable[[], bool] | None = None) -> list[Rollout]:
+            should_stop: Callable[[], bool] | None = None,
+            should_drain: Callable[[], bool] | None = None) -> list[Rollout]:
         queue: deque[tuple[RolloutJob, int]] = deque((j, 1) for j in jobs)
         results: list[Rollout] = []
         n = min(self.config.workers, len(jobs))
@@ -130,6 +131,10 @@ class LocalExecutor(Executor):
                         self._slots.remove(s)
                     busy.clear()
                     break
+                if should_drain is not None and queue and should_drain():
+                    queue.clear()
+                    if not busy:
+                        break
                 while queue and idle:
                     job, attempt = queue.popleft()
                     slot = idle.pop()
