@@ -10,6 +10,7 @@ import contextlib
 import fcntl
 import hashlib
 import json
+import os
 import shutil
 import time
 from collections import defaultdict
@@ -161,8 +162,14 @@ class Campaign:
                 pass
         return self.repo.add_worktree(wt, sha)
 
-    def evaluate(self, sha: str, cases: CaseSet, label: str) -> Evaluation:
-        """Run ``cases`` under harness ``sha``; finished rollouts are loaded, never re-run."""
+    def evaluate(self, sha: str, cases: CaseSet, label: str,
+                 against: Evaluation | None = None) -> Evaluation:
+        """Run ``cases`` under harness ``sha``; finished rollouts are loaded, never re-run.
+
+        With ``against`` (the champion's evaluation) and ``early_stop`` on, the evaluation stops
+        once the selector's decision to keep the champion is settled; the returned evaluation
+        then holds only the rollouts that ran.
+        """
         if label in self._evals:
             return self._evals[label]
         rdir = self.dir / "rollouts" / label
@@ -172,15 +179,31 @@ class Campaign:
             if r is not None and r.harness_commit == sha:
                 done[c.key] = r
         logged = {(e["label"], e["case"]) for e in self.journal.events("rollout")}
+        finished = self.journal_last("evaluation_finished", label=label)
         if not self.journal_has("evaluation_started", label=label):
             self.journal.append("evaluation_started", label=label, commit=sha,
                                 case_set=cases.name, n=len(cases))
         for k, r in done.items():  # records written just before a crash
             if (label, k) not in logged:
                 self._log_rollout(label, r)
-        todo = [c for c in cases.cases if c.key not in done]
+        todo = [c for c in cases.cases if c.key not in done] if finished is None else []
         self.reporter.evaluation_started(label, len(cases), len(done))
-        if todo:
+        todo = self._from_cache(sha, label, todo, done)
+        early = against is not None and self.spec.early_stop
+
+        def settled() -> bool:
+            if not early or against is None:
+                return False
+            partial = Evaluation(harness_commit=sha, case_set=cases.name,
+                                 rollouts=tuple(done[c.key] for c in cases.cases if c.key in done))
+            remaining = len(cases) - partial.n
+            if remaining == 0 or not self.selector.settled(against, partial, remaining):
+                return False
+            # settled: stop only if the settled verdict is to keep the champion (a promoted
+            # challenger's evaluation must be complete: it becomes the champion's)
+            return not self.selector.decide(against, _complete(partial, cases, sha)).promote
+
+        if todo and not settled():
             self._check_budget()
             wt = self._worktree(sha)
             jobs = [self._job(c, sha, wt, label) for c in todo]
@@ -188,30 +211,99 @@ class Campaign:
             def on_done(r: Rollout) -> None:
                 done[r.case.key] = r
                 self._log_rollout(label, r)
+                self._store_cache(r)
                 self.reporter.rollout_finished(label, r)
                 self.reg.notify("hevo_rollout_finished", run_dir=str(self.dir), label=label,
                                 rollout=r)
 
             t_exec = time.monotonic()
-            self.executor.run(jobs, on_done, should_drain=self._over_budget)
+            self.executor.run(jobs, on_done, should_stop=settled if early else None,
+                              should_drain=self._over_budget)
             self._timing["rollouts_s"] += time.monotonic() - t_exec
             if self._stop_reason:
                 raise BudgetExceeded(self._stop_reason)
         ev = Evaluation(harness_commit=sha, case_set=cases.name,
-                        rollouts=tuple(done[c.key] for c in cases.cases))
-        if not self.journal_has("evaluation_finished", label=label):
+                        rollouts=tuple(done[c.key] for c in cases.cases if c.key in done))
+        if finished is None:
+            saved = len(cases) - ev.n
+            if saved and not (early and settled()):
+                raise HarnessError(f"evaluation {label} is missing {saved} rollout(s) that the "
+                                   "executor did not return; run again to retry them")
             self.journal.append("evaluation_finished", label=label, commit=sha,
                                 case_set=cases.name, successes=ev.successes, n=ev.n,
-                                usage=ev.usage.model_dump())
+                                saved=saved, usage=ev.usage.model_dump())
         self._evals[label] = ev
         self.reporter.evaluation_finished(label, ev)
         self.reg.notify("hevo_evaluation_finished", run_dir=str(self.dir), label=label,
                         evaluation=ev)
         return ev
 
+    # ------------------------------------------------------------------ rollout cache
+    def _cache_dir(self) -> Path:
+        return self.spec.cache.dir or (self.dir / "cache")
+
+    def _cache_key(self, sha: str, case: Case) -> str | None:
+        if not self.spec.cache.enabled or not self.agent_probe.deterministic:
+            return None
+        payload = {"tree": self.repo.tree(sha), "case": case.key,
+                   "components": self._components(),
+                   "time_limit_s": self.spec.rollout.time_limit_s,
+                   "max_turns": self.spec.rollout.max_turns,
+                   "max_frames": self.spec.rollout.max_frames}
+        return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()
+                              ).hexdigest()
+
+    def _from_cache(self, sha: str, label: str, todo: list[Case],
+                    done: dict[str, Rollout]) -> list[Case]:
+        left = []
+        for c in todo:
+            key = self._cache_key(sha, c)
+            entry = self._cache_dir() / f"{key}.json" if key else None
+            hit = read_record(entry) if entry is not None and entry.is_file() else None
+            if hit is None or key is None:
+                left.append(c)
+                continue
+            record = self.dir / "rollouts" / label / f"{c.slug}.json"
+            frames = []
+            for f in hit.frames:
+                src = self._cache_dir() / key / Path(f).name
+                dst = record.with_suffix("") / Path(f).name
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                with contextlib.suppress(OSError):
+                    shutil.copyfile(src, dst)
+                frames.append(os.path.relpath(dst, self.dir))
+            ren = dict(zip(hit.frames, frames, strict=True))
+            timeline = tuple(e.model_copy(update={"images": tuple(ren.get(i, i) for i in e.images)})
+                             if e.images else e for e in hit.timeline)
+            r = hit.model_copy(update={"harness_commit": sha, "cached": True, "cache_key": key,
+                                       "frames": tuple(frames), "timeline": timeline})
+            from .rollout import write_record
+
+            write_record(record, r)
+            done[c.key] = r
+            self._log_rollout(label, r)
+            self.reporter.rollout_finished(label, r)
+        return left
+
+    def _store_cache(self, r: Rollout) -> None:
+        from .models import ExitReason
+
+        key = self._cache_key(r.harness_commit, r.case)
+        if key is None or r.exit_reason in (ExitReason.infra_error, ExitReason.time_limit):
+            return
+        cdir = self._cache_dir()
+        for f in r.frames:
+            dst = cdir / key / Path(f).name
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            with contextlib.suppress(OSError):
+                shutil.copyfile(self.dir / f, dst)
+        atomic_write(cdir / f"{key}.json", r.model_copy(update={"cache_key": key})
+                     .model_dump_json())
+
     def _log_rollout(self, label: str, r: Rollout) -> None:
         self.journal.append("rollout", label=label, case=r.case.key, success=r.success,
                             exit_reason=r.exit_reason.value, attempts=r.attempts,
+                            cached=r.cached, cache_key=r.cache_key,
                             wall_s=r.wall_s, cost_usd=round(self.spec.cost(r.usage, "agent"), 6),
                             tokens=r.usage.total_tokens)
 
@@ -224,6 +316,10 @@ class Campaign:
             seed=stable_seed(self.spec.seed, label, c.key), label=label,
             max_frames=self.spec.rollout.max_frames, retries=self.spec.rollout.retries,
         )
+
+    def journal_last(self, event: str, **match: Any) -> dict[str, Any] | None:
+        return next((r for r in reversed(self.journal.events(event))
+                     if all(r.get(k) == v for k, v in match.items())), None)
 
     def journal_has(self, event: str, **match: Any) -> bool:
         return any(all(r.get(k) == v for k, v in match.items()) for r in self.journal.events(event))
@@ -427,14 +523,19 @@ class Campaign:
             return rnd, champ_eval
 
         self.repo.set_ref(self.repo.ref("challenger", f"r{t:03d}"), challenger)
-        ch_eval = self.evaluate(challenger, self.train, self._label(challenger, "train"))
-        decision = self.selector.decide(champ_eval, ch_eval)
+        ch_eval = self.evaluate(challenger, self.train, self._label(challenger, "train"),
+                                against=champ_eval)
+        saved = len(self.train) - ch_eval.n
+        decision = self.selector.decide(champ_eval, _complete(ch_eval, self.train, challenger))
+        if saved:
+            decision = decision.model_copy(update={
+                "reason": f"{decision.reason} (settled early: {saved} rollouts not run)"})
         if not decision.promote:
             self.repo.set_ref(self.repo.ref("rejected", f"r{t:03d}"), challenger)
         rnd = Round(index=t, champion=champion, challenger=challenger, gate=gate,
                     attempts=attempts, champion_successes=champ_eval.successes,
                     challenger_successes=ch_eval.successes, decision=decision, summary=summary,
-                    usage=usage)
+                    usage=usage, saved_rollouts=saved)
         self.journal.append("round", round=rnd.model_dump(mode="json"),
                             timings=self._timings(t_round))
         return rnd, (ch_eval if decision.promote else champ_eval)
@@ -481,6 +582,19 @@ class Campaign:
             for wt in wdir.iterdir():
                 self.repo.remove_worktree(wt)
             shutil.rmtree(wdir, ignore_errors=True)
+
+
+def _complete(partial: Evaluation, cases: CaseSet, sha: str) -> Evaluation:
+    """``partial`` with a failure for every case it did not run (for a settled decision, any
+    completion decides the same)."""
+    from .models import ExitReason
+
+    have = partial.by_case()
+    filler = {c.key: Rollout(case=c, harness_commit=sha, agent="(not run)", success=False,
+                             exit_reason=ExitReason.agent_stopped, error="not run: settled")
+              for c in cases.cases if c.key not in have}
+    return Evaluation(harness_commit=sha, case_set=cases.name,
+                      rollouts=tuple(have.get(c.key) or filler[c.key] for c in cases.cases))
 
 
 def _diff(old: Any, new: Any, skip: tuple[str, ...] = (), path: str = "") -> list[str]:

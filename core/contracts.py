@@ -39,7 +39,7 @@ class PluginConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-class Plugin:
+class Plugin(abc.ABC):
     """Common base: a ``name`` and a ``Config``. Subclasses override both."""
 
     name: ClassVar[str] = ""

@@ -249,3 +249,5 @@ class Round(Frozen):
     decision: Decision | None
     summary: str = ""
     usage: Usage = Usage()
+    saved_rollouts: int = Field(default=0, description="Challenger rollouts not run because "
+                                "the decision was settled early.")

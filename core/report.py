@@ -33,6 +33,9 @@ def summarize(st: dict[str, Any]) -> dict[str, Any]:
         "heldout_max": max(rates) if rates else None,
         "heldout_nodes": len(rates),
         "finished": st["finished"],
+        "rollouts_run": st["rollouts_run"],
+        "rollouts_saved": st["rollouts_saved"],
+        "rollouts_cached": st["rollouts_cached"],
     }
 
 
@@ -69,6 +72,10 @@ def markdown(statuses: list[dict[str, Any]], plot_name: str) -> str:
     lines = ["# hevo report", "", "| " + " | ".join(HEADER) + " |",
              "|" + "---|" * len(HEADER)]
     lines += ["| " + " | ".join(r) + " |" for r in table_rows(sums)]
+    lines += ["", "| campaign | rollouts run | from the cache | saved by early stopping |",
+              "|---|---|---|---|"]
+    lines += [f"| {s['name']} | {s['rollouts_run']} | {s['rollouts_cached']} | "
+              f"{s['rollouts_saved']} |" for s in sums]
     lines += ["", f"![training success per round]({plot_name})", ""]
     for st in statuses:
         lines += [f"## {st['name']} ({st['selector']})", "",

@@ -108,6 +108,15 @@ class ModelPrice(_Strict):
                 + usage.output_tokens * self.output_per_mtok) / 1e6
 
 
+class CacheSection(_Strict):
+    enabled: bool = Field(True, description="Reuse a rollout already run with the same harness "
+                          "tree, agent, simulator and interface settings and case, when the task "
+                          "agent is deterministic (never otherwise).")
+    dir: Path | None = Field(None, description="Cache folder (relative to the spec); share it "
+                             "between campaigns to reuse their rollouts. Default: "
+                             "results_dir/cache.")
+
+
 class CampaignSpec(_Strict):
     name: str = Field(description="Campaign name: names the branch, refs and results.")
     seed: int = Field(0, ge=0, description="Seed of the optimizer and agent noise.")
@@ -125,6 +134,9 @@ class CampaignSpec(_Strict):
                        "nodes-1 other challengers spread over the rounds.")
     rollout: RolloutSection = RolloutSection()
     gate: GateSection = GateSection()
+    early_stop: bool = Field(True, description="Stop a challenger's evaluation once the "
+                             "selector's decision to keep the champion can no longer change.")
+    cache: CacheSection = CacheSection()
     protected_paths: list[str] = Field(default_factory=list, description="Globs the optimizer "
                                        "may not touch, relative to the harness repository.")
     results_dir: Path = Field(description="Where the run lives (relative to the spec).")
@@ -254,6 +266,8 @@ def load_spec(path: Path, registry: Any | None = None) -> CampaignSpec:
     spec = spec.model_copy(update={
         "results_dir": (base / spec.results_dir).resolve(),
         "harness": spec.harness.model_copy(update={"repo": (base / spec.harness.repo).resolve()}),
+        "cache": spec.cache.model_copy(update={
+            "dir": (base / spec.cache.dir).resolve() if spec.cache.dir else None}),
     })
 
     # plugin sections: type and config

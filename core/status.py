@@ -56,7 +56,10 @@ def load_status(run_dir: Path) -> dict[str, Any]:
         "rounds": rounds,
         "heldout": [{k: r[k] for k in ("node", "commit", "successes", "n")}
                     for r in records if r["event"] == "heldout"],
-        "rollouts_run": len(rollouts),
+        "rollouts_run": sum(1 for r in rollouts if not r.get("cached")),
+        "rollouts_cached": sum(1 for r in rollouts if r.get("cached")),
+        "rollouts_saved": sum(r.get("saved", 0) for r in records
+                              if r["event"] == "evaluation_finished"),
         "rollouts_retried": sum(1 for r in rollouts if r.get("attempts", 1) > 1),
         "cost_usd": round(sum(r.get("cost_usd", 0.0) for r in rollouts), 4),
         "finished": any(r["event"] == "campaign_finished" for r in records),
@@ -89,5 +92,6 @@ def print_status(run_dir: Path, console: Any = None) -> None:
     state = "finished" if st["finished"] else ("stopped: " + st["stopped"] if st["stopped"]
                                                else "in progress (run the spec again to resume)")
     c.print(f"champion {(st['champion'] or '')[:12]}; {st['rollouts_run']} rollouts run "
-            f"({st['rollouts_retried']} retried); {len(st['rounds'])}/{st['rounds_planned']} "
-            f"rounds; {state}")
+            f"({st['rollouts_retried']} retried), {st['rollouts_cached']} from the cache, "
+            f"{st['rollouts_saved']} saved by early stopping; "
+            f"{len(st['rounds'])}/{st['rounds_planned']} rounds; {state}")
