@@ -102,6 +102,7 @@ class Campaign:
         self._evals: dict[str, Evaluation] = {}
         self._stop_reason: str | None = None
         self._timing: defaultdict[str, float] = defaultdict(float)
+        self._trees: dict[str, str] = {}
 
     # ------------------------------------------------------------------ setup
     def _prepare(self) -> None:
@@ -203,6 +204,12 @@ class Campaign:
             # challenger's evaluation must be complete: it becomes the champion's)
             return not self.selector.decide(against, _complete(partial, cases, sha)).promote
 
+        if early and against is not None:
+            # run first the cases the champion failed: they are the likeliest challenger
+            # failures, so a decision to keep the champion settles soonest (order changes
+            # nothing else: each rollout's noise is seeded by its case)
+            ok = {k for k, r in against.by_case().items() if r.success}
+            todo.sort(key=lambda c: c.key in ok)
         if todo and not settled():
             self._check_budget()
             wt = self._worktree(sha)
@@ -245,7 +252,7 @@ class Campaign:
     def _cache_key(self, sha: str, case: Case) -> str | None:
         if not self.spec.cache.enabled or not self.agent_probe.deterministic:
             return None
-        payload = {"tree": self.repo.tree(sha), "case": case.key,
+        payload = {"tree": self._tree(sha), "case": case.key,
                    "components": self._components(),
                    "time_limit_s": self.spec.rollout.time_limit_s,
                    "max_turns": self.spec.rollout.max_turns,
@@ -313,9 +320,18 @@ class Campaign:
             case=c, harness_commit=sha, harness_dir=str(wt), run_dir=str(self.dir),
             record_path=str(rdir / f"{c.slug}.json"), components=self._components(),
             time_limit_s=self.spec.rollout.time_limit_s, max_turns=self.spec.rollout.max_turns,
-            seed=stable_seed(self.spec.seed, label, c.key), label=label,
+            seed=stable_seed(self.spec.seed, label.split("-")[0], self._tree(sha), c.key),
+            label=label,
             max_frames=self.spec.rollout.max_frames, retries=self.spec.rollout.retries,
         )
+
+    def _tree(self, sha: str) -> str:
+        """Agent noise is seeded by the harness's content, not its commit id, so the same
+        harness on the same case draws the same noise in any campaign."""
+        tree = self._trees.get(sha)
+        if tree is None:
+            tree = self._trees[sha] = self.repo.tree(sha)
+        return tree
 
     def journal_last(self, event: str, **match: Any) -> dict[str, Any] | None:
         return next((r for r in reversed(self.journal.events(event))
@@ -510,7 +526,9 @@ class Campaign:
 
         assert gate is not None
         if challenger is None:
-            last_commit = gates[-1].get("commit") if gates else None
+            # the journal, not `gates` (read before this run's attempts), knows the last one
+            tried = [g for g in self.journal.events("gate") if g["round"] == t]
+            last_commit = tried[-1].get("commit") if tried else None
             rnd = Round(index=t, champion=champion, challenger=None, gate=gate, attempts=attempts,
                         champion_successes=champ_eval.successes, challenger_successes=None,
                         decision=Decision(promote=False, reason="no challenger passed the gate "

@@ -8,6 +8,7 @@ code paths a robosuite campaign uses.
 
 from __future__ import annotations
 
+import json
 import os
 import struct
 import subprocess
@@ -238,6 +239,9 @@ class FakeAgent(TaskAgent):
         die_once_dir: str | None = Field(None, description="Die only on the first attempt "
                                          "(marker files here).")
         delay_s: float = Field(0.0, ge=0, description="Sleep per tool call.")
+        trace_file: str | None = Field(None, description="Append one JSON line per rollout "
+                                       "started ({case, seed, pid}) to this file, so tests can "
+                                       "count how often each rollout ran.")
 
     config: Config
 
@@ -249,6 +253,13 @@ class FakeAgent(TaskAgent):
         c = self.config
         rng = np.random.default_rng(session.seed)
         me = session.case.key if session.case else ""
+        if c.trace_file:
+            line = json.dumps({"case": me, "seed": session.seed, "pid": os.getpid()}) + "\n"
+            fd = os.open(c.trace_file, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+            try:
+                os.write(fd, line.encode())  # one write on O_APPEND: lines never interleave
+            finally:
+                os.close(fd)
         if me in c.crash_on:
             raise RuntimeError(f"fake agent crash on {me}")
         if me in c.die_on:
@@ -291,12 +302,17 @@ class FakeOptimizer(Optimizer):
         schedule: list[str] = Field(default_factory=lambda: ["good"],
                                     description="Action per attempt (the last repeats).")
         step: float = Field(0.01, description="Change of grasp_offset per good proposal.")
+        regress_prob: float = Field(0.0, ge=0, le=1, description="Chance (seeded by the "
+                                    "request) that a 'good' proposal regresses instead.")
 
     config: Config
 
     def propose(self, request: ProposalRequest) -> Proposal:
         sched = self.config.schedule
         what = sched[min(request.attempt - 1, len(sched) - 1)]
+        if what == "good" and self.config.regress_prob:
+            if np.random.default_rng(request.seed).random() < self.config.regress_prob:
+                what = "regress"
         wt = request.worktree
         if request.attempt > 1:  # repair: start again from the champion
             _git(wt, "reset", "-q", "--hard", request.champion)
@@ -311,7 +327,7 @@ class FakeOptimizer(Optimizer):
         m = yaml.safe_load(path.read_text())
         g = m.setdefault("guide", {})
         cur = float(g.get("grasp_offset", 0.0))
-        new = cur - self.config.step if what != "regress" else cur + 5 * self.config.step
+        new = cur - self.config.step if what != "regress" else cur + 2 * self.config.step
         new = round(new, 4) + 0.0
         g["grasp_offset"] = new
         if what == "break_manifest":
