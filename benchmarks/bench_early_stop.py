@@ -24,7 +24,7 @@ seed: 3
 harness: {{repo: harness-{mode}}}
 simulator: {{type: fake}}
 interface: {{type: fake}}
-agent: {{type: fake_agent, noise: 0.012}}
+agent: {{type: fake_agent, noise: 0.007}}
 optimizer: {{type: fake_opt, step: 0.002, regress_prob: 0.6}}
 selector: {{type: champion_challenger}}
 executor: {{type: local, workers: 2}}

@@ -572,8 +572,12 @@ class Campaign:
     def node_commits(self, champion: str, k: int) -> list[tuple[str, str]]:
         """The final champion plus k-1 other challengers spread evenly over the rounds."""
         nodes = [("final champion", champion)]
-        others = [(r.index, r.challenger, bool(r.decision and r.decision.promote))
-                  for r in self._rounds if r.challenger and r.challenger != champion]
+        others: list[tuple[int, str, bool]] = []
+        seen = {champion}
+        for r in self._rounds:  # a commit proposed twice is one node
+            if r.challenger and r.challenger not in seen:
+                seen.add(r.challenger)
+                others.append((r.index, r.challenger, bool(r.decision and r.decision.promote)))
         if k > 1 and others:
             want = min(k - 1, len(others))
             step = len(others) / want

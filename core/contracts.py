@@ -39,7 +39,7 @@ class PluginConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-class Plugin(abc.ABC):
+class Plugin(abc.ABC):  # noqa: B024 - each kind's base declares the abstract methods
     """Common base: a ``name`` and a ``Config``. Subclasses override both."""
 
     name: ClassVar[str] = ""

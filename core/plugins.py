@@ -19,7 +19,7 @@ import pluggy
 
 from . import hookspecs
 from .contracts import PLUGIN_KINDS, Plugin
-from .errors import PluginError, unknown_name
+from .errors import PluginError, suggest, unknown_name
 
 GROUP = "hevo"
 _HOOK_OF_KIND = {
@@ -68,7 +68,19 @@ class Registry:
         self._by_kind = self._collect()
 
     def _register(self, obj: Any, source: str, dist: str, version: str) -> None:
-        self.pm.register(obj, name=source)
+        try:
+            self.pm.register(obj, name=source)
+            # a hookimpl with a misspelt name would otherwise be ignored without a word
+            # (@hookimpl(optionalhook=True) marks one for a hook a newer hevo may have)
+            for name in self.pm.hook.__dict__:
+                hook = getattr(self.pm.hook, name)
+                if hook.spec is None and any(i.plugin is obj and not i.optionalhook
+                                             for i in hook.get_hookimpls()):
+                    known = sorted(n for n in dir(hookspecs) if n.startswith("hevo_"))
+                    raise PluginError(f"{source} ({dist}): {name} is not a hevo hook. "
+                                      f"{suggest(name, known)}Hooks: {', '.join(known)}")
+        except pluggy.PluginValidationError as e:
+            raise PluginError(f"{source} ({dist}): {e}") from e
         self._sources[id(obj)] = (source, dist, version)
 
     def _load_entry_points(self) -> None:

@@ -24,7 +24,8 @@ params:                             # read by tools.py (see Params there)
   screenshot_width: 256
   screenshot_height: 256
   locate_center: mean               # mean of the visible points, or bbox (middle of the extent)
-  locate_min_points: 10
+  locate_min_points: 10             # fewer points: the object is not visible
+  locate_trim_pct: 0.0              # percent of points ignored at each end of the extent
 guide:                              # the operating guide in machine-readable form
   version: 1
   procedure:

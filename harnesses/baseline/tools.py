@@ -13,7 +13,6 @@ from dataclasses import dataclass, fields
 from typing import Any, Literal
 
 import numpy as np
-
 from hevo.core import Controls, Feedback, Pose, Toolbox, ToolError, ToolResult
 
 
@@ -33,6 +32,7 @@ class Params:
     screenshot_height: int = 256
     locate_center: str = "mean"  # "mean" of the visible points, or "bbox" (middle of extent)
     locate_min_points: int = 10  # fewer points than this: the object is not visible
+    locate_trim_pct: float = 0.0  # ignore this percentage of points at each end of the extent
 
     @classmethod
     def from_dict(cls, raw: dict[str, Any]) -> Params:
@@ -66,6 +66,8 @@ class Params:
                 raise ValueError(f"params.{k} must be >= 1")
         if p.gripper_settle_steps < 0 or p.locate_min_points < 1:
             raise ValueError("params.gripper_settle_steps must be >= 0, locate_min_points >= 1")
+        if not 0.0 <= p.locate_trim_pct < 50.0:
+            raise ValueError("params.locate_trim_pct must be in [0, 50)")
         return p
 
 
@@ -149,11 +151,14 @@ def build_tools(controls: Controls, params: dict[str, Any]) -> Toolbox:
             remaining = float(np.linalg.norm(goal - _vec(got.pos)))
             lines.append(f"clipped: asked for {requested:.3f} m, at most {p.max_translation_m:.3f} "
                          f"m per call; {remaining:.3f} m still to go")
-        if float(np.linalg.norm(_vec(got.pos) - want)) > 1e-4:
-            lines.append("clipped to the workspace")
+        edge = [a for a, g, w in zip("xyz", _vec(got.pos), want, strict=True) if abs(g - w) > 1e-4]
+        if edge:
+            lines.append(f"clipped to the workspace along {', '.join(edge)}: the target cannot "
+                         "go further that way")
         data = target_data()
         data.update(moved_m=round(moved, 4), clipped=clipped, requested_m=round(requested, 4),
-                    remaining_m=round(float(np.linalg.norm(goal - _vec(got.pos))), 4))
+                    remaining_m=round(float(np.linalg.norm(goal - _vec(got.pos))), 4),
+                    workspace_axes=edge)
         if data["segment_m"] > p.max_segment_m:
             lines.append(f"note: the target is {data['segment_m']:.3f} m from the arm; execute "
                          f"refuses more than {p.max_segment_m:.3f} m")
@@ -194,7 +199,8 @@ def build_tools(controls: Controls, params: dict[str, Any]) -> Toolbox:
     @box.tool
     def locate(object: str) -> ToolResult:
         """Estimate where a task object is from the depth cameras: its centre, its size along
-        x, y, z, and its heading (principal axis in the table plane), in metres and degrees."""
+        x, y, z, its top and bottom heights, and its heading (principal axis in the table
+        plane), in metres and degrees."""
         names = controls.objects()
         if object not in names:
             raise ToolError(f"unknown object {object!r}; objects: {', '.join(names)}")
@@ -202,7 +208,11 @@ def build_tools(controls: Controls, params: dict[str, Any]) -> Toolbox:
         if len(pts) < p.locate_min_points:
             raise ToolError(f"{object} is not visible ({len(pts)} points); move the arm out of "
                             "the way and try again")
-        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        if p.locate_trim_pct > 0:
+            lo = np.percentile(pts, p.locate_trim_pct, axis=0)
+            hi = np.percentile(pts, 100.0 - p.locate_trim_pct, axis=0)
+        else:
+            lo, hi = pts.min(axis=0), pts.max(axis=0)
         center = (lo + hi) / 2 if p.locate_center == "bbox" else pts.mean(axis=0)
         extent = hi - lo
         xy = pts[:, :2] - pts[:, :2].mean(axis=0)
@@ -213,9 +223,10 @@ def build_tools(controls: Controls, params: dict[str, Any]) -> Toolbox:
         if abs(proj.max()) < abs(proj.min()):  # point the axis at the longer side
             axis, proj = -axis, -proj
         heading = math.degrees(math.atan2(axis[1], axis[0]))
-        text = (f"{object}: centre {_fmt(center)} m, size {_fmt(extent)} m, heading "
-                f"{heading:.0f} deg ({len(pts)} points)")
+        text = (f"{object}: centre {_fmt(center)} m, size {_fmt(extent)} m, top z {hi[2]:.3f} m, "
+                f"bottom z {lo[2]:.3f} m, heading {heading:.0f} deg ({len(pts)} points)")
         data = {"object": object, "center": _r(center), "extent": _r(extent),
+                "top_z": round(float(hi[2]), 4), "bottom_z": round(float(lo[2]), 4),
                 "heading_deg": round(heading, 1), "points": len(pts),
                 "axis_span_m": [round(float(proj.min()), 4), round(float(proj.max()), 4)]}
         return ToolResult(text=text, data=data)
@@ -233,8 +244,8 @@ def build_tools(controls: Controls, params: dict[str, Any]) -> Toolbox:
                                 "gripper": state["gripper"], "executes": state["executes"],
                                 **target_data()}
         if fb is not None:
-            lines.append(f"last execute: holding {fb.holding or 'nothing'}, opening "
-                         f"{fb.gripper_opening:.2f}, contacts {', '.join(fb.contacts) or 'none'}")
+            lines.append(f"last execute: holding: {fb.holding or 'nothing'}; opening "
+                         f"{fb.gripper_opening:.2f}; contacts: {', '.join(fb.contacts) or 'none'}")
             data.update(holding=fb.holding, gripper_opening=round(fb.gripper_opening, 3),
                         contacts=list(fb.contacts))
         return ToolResult(text="\n".join(lines), data=data)
@@ -283,7 +294,7 @@ def build_tools(controls: Controls, params: dict[str, Any]) -> Toolbox:
                               data={"gripper": state["gripper"]})
         saved = controls.target()
         fb = controls.execute([controls.robot_pose()], max_steps=p.gripper_settle_steps,
-                              tolerance_m=0.0)
+                              tolerance_m=1e-4)
         if controls.target() != saved:  # settling in place must not move the staged target
             controls.set_target(saved)
         state["feedback"] = fb

@@ -40,6 +40,7 @@ class Unconditional(Selector):
     name = "unconditional"
 
     def decide(self, champion: Evaluation, challenger: Evaluation) -> Decision:
+        _check_same_cases(champion, challenger)
         return Decision(
             promote=True,
             reason=f"unconditional acceptance ({challenger.successes} vs "

@@ -1,0 +1,334 @@
+"""Shared machinery of the CLI agents (Codex, Claude Code), task agents and optimizers alike.
+
+Finding the binary (with the npm package to install when it is missing), a clean environment with
+telemetry off, spawning in its own process group, reading a JSONL event stream without blocking,
+killing the whole process tree, and the pump loop that serves a rollout's tools over MCP to a CLI
+while it runs. Nothing here imports more than the standard library at import time.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import select
+import shutil
+import signal
+import subprocess
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import IO, Any
+
+from hevo.core import AgentSession, ExitReason, PluginError, ToolResult, Usage
+
+#: npm packages (pinned to the versions hevo is tested with) that provide each CLI
+NPM_PACKAGES = {"codex": "@openai/codex@0.172.0", "claude": "@anthropic-ai/claude-code@2.1.346"}
+
+
+class AgentCliError(RuntimeError):
+    """The CLI failed in a way that ends the rollout or the proposal (the model API refused,
+    the CLI crashed, the MCP server did not connect)."""
+
+
+def find_binary(configured: str | None, name: str) -> str:
+    """The CLI's executable: ``configured`` (a path or a name on PATH), else ``name`` on PATH."""
+    package = NPM_PACKAGES.get(name, name)
+    want = configured or name
+    found = shutil.which(want) if os.sep not in want else (
+        want if os.path.isfile(want) and os.access(want, os.X_OK) else None)
+    if found is None:
+        where = f"binary {want!r} is not an executable file" if configured else \
+            f"no `{name}` on PATH"
+        raise PluginError(f"the {name} CLI is not installed ({where}); fix: "
+                          f"`npm install -g {package}`, or set `binary:` in the spec's section "
+                          "to the executable's path")
+    return found
+
+
+def api_key(env_name: str | None, cli: str) -> str | None:
+    """The API key from the environment variable the spec names (None when it names none)."""
+    if not env_name:
+        return None
+    value = os.environ.get(env_name)
+    if not value:
+        raise PluginError(f"the {cli} agent reads its API key from ${env_name}, which is not set; "
+                          f"fix: export {env_name}=..., or set `api_key_env:` to the variable "
+                          "that holds the key (null for an endpoint that needs none)")
+    return value
+
+
+def child_env(extra: dict[str, str], drop: tuple[str, ...] = ()) -> dict[str, str]:
+    """This process's environment without the variables in ``drop`` (prefixes end in ``*``),
+    plus ``extra``."""
+    env = dict(os.environ)
+    for key in list(env):
+        for d in drop:
+            if (d.endswith("*") and key.startswith(d[:-1])) or key == d:
+                env.pop(key, None)
+    env.update(extra)
+    return env
+
+
+# --------------------------------------------------------------------------- the process
+
+
+class CliProcess:
+    """A CLI started in its own session (process group) with its stdout read as JSONL.
+
+    Every raw stdout line is appended to ``transcript`` when given; stderr goes to a file whose
+    tail :meth:`stderr_tail` returns. The prompt goes in on stdin (from a file, so a long prompt
+    never blocks the start).
+    """
+
+    def __init__(self, argv: list[str], *, cwd: Path, env: dict[str, str], stdin_text: str = "",
+                 transcript: Path | None = None, stderr_path: Path | None = None) -> None:
+        self.argv = argv
+        self._tmp = tempfile.TemporaryDirectory(prefix="hevo-cli-")
+        tmp = Path(self._tmp.name)
+        stdin_file = tmp / "prompt.txt"
+        stdin_file.write_text(stdin_text)
+        self.stderr_path = stderr_path or tmp / "stderr.txt"
+        self.stderr_path.parent.mkdir(parents=True, exist_ok=True)
+        self._transcript: IO[str] | None = None
+        if transcript is not None:
+            transcript.parent.mkdir(parents=True, exist_ok=True)
+            self._transcript = transcript.open("a")
+        self._buf = b""
+        self.other_lines: list[str] = []
+        self.t0 = time.monotonic()
+        with stdin_file.open("rb") as fin, self.stderr_path.open("wb") as ferr:
+            try:
+                self.proc = subprocess.Popen(argv, cwd=cwd, env=env, stdin=fin,
+                                             stdout=subprocess.PIPE, stderr=ferr,
+                                             start_new_session=True)
+            except OSError as e:
+                self._tmp.cleanup()
+                raise AgentCliError(f"could not start {argv[0]}: {e}") from e
+        assert self.proc.stdout is not None
+        self._fd = self.proc.stdout.fileno()
+        os.set_blocking(self._fd, False)
+        self._eof = False
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    def poll(self) -> int | None:
+        return self.proc.poll()
+
+    @property
+    def returncode(self) -> int | None:
+        return self.proc.returncode
+
+    def read_events(self, timeout: float = 0.0) -> list[dict[str, Any]]:
+        """Events available now (waiting up to ``timeout`` for the first bytes)."""
+        if self._eof:
+            return []
+        if timeout > 0:
+            with contextlib.suppress(OSError, ValueError):
+                select.select([self._fd], [], [], timeout)
+        chunks = []
+        while True:
+            try:
+                data = os.read(self._fd, 65536)
+            except BlockingIOError:
+                break
+            except OSError:
+                data = b""
+            if not data:
+                self._eof = True
+                break
+            chunks.append(data)
+        if not chunks and not (self._eof and self._buf):
+            return []
+        self._buf += b"".join(chunks)
+        lines = self._buf.split(b"\n")
+        self._buf = lines.pop()
+        if self._eof and self._buf:
+            lines.append(self._buf)
+            self._buf = b""
+        events: list[dict[str, Any]] = []
+        for raw in lines:
+            line = raw.decode("utf-8", "replace").strip()
+            if not line:
+                continue
+            if self._transcript is not None:
+                self._transcript.write(line + "\n")
+            try:
+                ev = json.loads(line)
+            except ValueError:
+                self.other_lines.append(line)
+                continue
+            if isinstance(ev, dict):
+                events.append(ev)
+        if self._transcript is not None:
+            self._transcript.flush()
+        return events
+
+    def kill(self, grace_s: float = 2.0) -> None:
+        """End the whole process tree: SIGTERM to the group, SIGKILL after ``grace_s``."""
+        if self.proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(self.proc.pid, signal.SIGTERM)
+            try:
+                self.proc.wait(grace_s)
+            except subprocess.TimeoutExpired:
+                pass
+        # children that outlived the leader (MCP servers, shells) go too
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            self.proc.wait(5)
+
+    def close(self) -> None:
+        if self.proc.stdout is not None:
+            self.proc.stdout.close()
+        if self._transcript is not None:
+            self._transcript.close()
+            self._transcript = None
+        self._tmp.cleanup()
+
+    def stderr_tail(self, n: int = 2000) -> str:
+        try:
+            data = self.stderr_path.read_bytes()[-n:]
+        except OSError:
+            return ""
+        return data.decode("utf-8", "replace").strip()
+
+
+def wait_for_exit(cli: CliProcess, on_event: Callable[[dict[str, Any]], None],
+                  deadline: float | None, poll_s: float = 0.1) -> bool:
+    """Feed ``cli``'s events to ``on_event`` until it exits; False if ``deadline`` (monotonic)
+    passed first (the process is then killed)."""
+    while True:
+        for ev in cli.read_events(timeout=poll_s):
+            on_event(ev)
+        if cli.poll() is not None:
+            for ev in cli.read_events():
+                on_event(ev)
+            return True
+        if deadline is not None and time.monotonic() >= deadline:
+            cli.kill()
+            for ev in cli.read_events():
+                on_event(ev)
+            return False
+
+
+# --------------------------------------------------------------------------- task-agent runs
+
+
+class _DrainFirst:
+    """The session as the MCP bridge sees it: the CLI's pending events are handled before each
+    tool call runs, so a model turn lands on the timeline before the calls it made."""
+
+    def __init__(self, session: AgentSession, drain: Callable[[], None]) -> None:
+        self._session = session
+        self._drain = drain
+
+    def call(self, name: str, arguments: dict[str, Any] | None = None) -> ToolResult:
+        self._drain()
+        return self._session.call(name, arguments)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._session, name)
+
+
+def prompt_for(session: AgentSession, template: str) -> str:
+    """The task prompt: ``template`` with ``{system_prompt}`` (the harness's operating guide),
+    ``{instruction}`` (the task) and ``{max_turns}``."""
+    return template.format(system_prompt=session.system_prompt.strip(),
+                           instruction=session.instruction.strip(),
+                           max_turns=session.max_turns)
+
+
+DEFAULT_TASK_PROMPT = (
+    "{system_prompt}\n\n"
+    "# Your task\n\n"
+    "{instruction}\n\n"
+    "Act only through the tools of the MCP server `hevo`; you have at most {max_turns} tool "
+    "calls. When the task is done, or cannot be done, end the episode with its end tool.\n"
+)
+
+
+def run_task_cli(session: AgentSession, argv: Callable[[str], list[str]], *, env: dict[str, str],
+                 cwd: Path, prompt: str, on_event: Callable[[dict[str, Any]], None],
+                 done_grace_s: float, label: str) -> CliProcess:
+    """Serve ``session``'s tools over MCP, run the CLI ``argv(mcp_url)`` and pump its tool calls
+    on this thread until it exits, the episode ends (then ``done_grace_s`` more for its last
+    words) or the rollout's time runs out, then kill its process tree.
+
+    Returns the finished process (closed) for its exit code and stderr. The time limit ends the
+    session with ``time_limit``.
+    """
+    from hevo.core.mcp import ToolBridge
+
+    cli: CliProcess | None = None
+
+    def drain() -> None:
+        if cli is not None:
+            for ev in cli.read_events():
+                on_event(ev)
+
+    bridge = ToolBridge(_DrainFirst(session, drain), name="hevo")  # type: ignore[arg-type]
+    url = bridge.serve_http()
+    try:
+        cli = CliProcess(argv(url), cwd=cwd, env=env, stdin_text=prompt)
+        done_at: float | None = None
+        while True:
+            drain()
+            if cli.poll() is not None:
+                break
+            left = session.time_left()
+            if left <= 0:
+                session.end(ExitReason.time_limit,
+                            f"rollout time limit of {session.time_limit_s:g} s reached; {label} "
+                            "was stopped")
+                break
+            if session.done:
+                done_at = done_at or time.monotonic()
+                if time.monotonic() - done_at >= done_grace_s:
+                    break
+            if not bridge.pump(timeout=max(0.0, min(0.05, left))):
+                for ev in cli.read_events(timeout=0.0):
+                    on_event(ev)
+    finally:
+        if cli is not None:
+            cli.kill()
+            drain()
+            cli.close()
+        bridge.stop()
+    return cli
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def usage_of(input_tokens: int = 0, cached: int = 0, output: int = 0, reasoning: int = 0,
+             cost_usd: float = 0.0) -> Usage:
+    return Usage(input_tokens=int(input_tokens), cached_input_tokens=int(cached),
+                 output_tokens=int(output), reasoning_tokens=int(reasoning),
+                 cost_usd=float(cost_usd))
+
+
+def toml_str(value: str) -> str:
+    """A TOML basic string (for Codex's ``-c key=value`` overrides)."""
+    return json.dumps(value)
+
+
+@contextlib.contextmanager
+def private_dir(parent: Path | None, prefix: str) -> Iterator[Path]:
+    """A fresh directory (removed afterwards) for a CLI's home, under ``parent`` if given."""
+    if parent is not None:
+        parent.mkdir(parents=True, exist_ok=True)
+    d = Path(tempfile.mkdtemp(prefix=prefix, dir=parent))
+    try:
+        yield d
+    finally:
+        shutil.rmtree(d, ignore_errors=True)
+
+
+def clip(text: str, n: int = 4000) -> str:
+    text = text.strip()
+    return text if len(text) <= n else text[: n - 20] + f" ... [{len(text) - n + 20} more]"

@@ -1,0 +1,675 @@
+"""The ``viser`` interface: a browser 3D GUI of the scene, looked at through headless Chromium.
+
+What the agent sees is a viser page: the scene as a coloured point cloud fused from the
+simulator's depth cameras, a metric grid with labelled ticks and world axes on the workspace
+floor, the virtual target gripper (translucent magenta, with a transform gizmo, a drop line to
+the floor and its coordinates) and the real gripper (cyan). Screenshots come from named camera
+presets (``front``, ``top``, ``side``, ``oblique``), from the simulator's own cameras, or from a
+free pose (``free:px,py,pz:lx,ly,lz[:fov]``).
+
+The primitives are the ``camera`` interface's: target pose, gripper, execute with controller
+feedback and perception come from :class:`~hevo.plugins.interfaces.camera.CameraControls`, so a
+harness switches interface in the spec and nothing else. Only the pictures differ.
+
+Per worker process: one viser server per interface instance and one Chromium per process (see
+``_browser``), both reused across rollouts; ``close()`` (when the worker ends) stops them. The
+agent's page hides viser's panels and notices; its picture is taken after the page acknowledges
+the scene update (a token written into the page after the update, then ``ack_frames`` animation
+frames), never after a fixed sleep. A crashed page or browser is replaced and the screenshot
+taken again; the rollout goes on.
+
+Live view: the same server serves any number of viewers (``live_url``); with ``HEVO_LIVE_DIR``
+set (``hevo run --live``, ``hevo try``) the URL is announced through :mod:`hevo.core.live`.
+Viewers cannot move the target: a drag on the gizmo snaps back at once (the target moves only
+through the harness's tools); their own camera is theirs.
+
+Registration stays cheap: viser, playwright and numpy are imported inside methods.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import socket
+import sys
+import threading
+import time
+import weakref
+from collections import deque
+from collections.abc import Iterator, Sequence
+from typing import TYPE_CHECKING, Any, ClassVar, Literal
+
+from hevo.core import Controls, Feedback, HevoError, Image, Interface, PluginConfig, Pose, Scene
+from pydantic import Field, model_validator
+
+from . import _browser
+from . import _viser_scene as vs
+from .camera import CameraControls, CameraInterface
+
+if TYPE_CHECKING:
+    import numpy as np
+
+#: Everything but the WebGL canvas is invisible to the agent: panels, title bar, notices (such
+#: as "Software WebGL rendering detected"). ``visibility`` keeps the layout, so the canvas keeps
+#: its size, and leaves the DOM text readable for the frame acknowledgement.
+HIDE_PANELS_CSS = ("body * { visibility: hidden !important; } "
+                   "canvas { visibility: visible !important; }")
+
+_CLIENT_TOKEN = "hevo-client-{}."
+_CLIENT_RE = r"hevo-client-(\d+)\."
+_ACK_TOKEN = "hevo-ack-{}."
+
+
+class _WatchedScene(Scene):
+    """The scene as the controller sees it; every control step also feeds the live view."""
+
+    def __init__(self, scene: Scene, on_step: Any) -> None:
+        self._s = scene
+        self._on_step = on_step
+        self.info = scene.info
+        self.control_dt = scene.control_dt
+
+    def cameras(self) -> list[str]:
+        return self._s.cameras()
+
+    def render(self, camera: str, width: int, height: int, depth: bool = True) -> Any:
+        return self._s.render(camera, width, height, depth)
+
+    def eef_pose(self) -> Pose:
+        return self._s.eef_pose()
+
+    def gripper_opening(self) -> float:
+        return self._s.gripper_opening()
+
+    def apply(self, dpos: Sequence[float], drot: Sequence[float], gripper: float) -> None:
+        self._s.apply(dpos, drot, gripper)
+        self._on_step()
+
+    def contacts(self) -> list[str]:
+        return self._s.contacts()
+
+    def held_object(self) -> str | None:
+        return self._s.held_object()
+
+    def success(self) -> bool:  # the controls never call it; here for the ABC
+        return self._s.success()
+
+    def workspace(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        return self._s.workspace()
+
+
+class ViserControls(Controls):
+    """The primitives of one episode over the GUI. Created by :meth:`ViserInterface.open`; the
+    harness gets this object (as a :class:`Controls`), never the scene."""
+
+    def __init__(self, iface: ViserInterface, scene: Scene) -> None:
+        self._iface = iface
+        self._cfg = iface.config
+        self._scene = scene
+        self.instruction = scene.info.instruction
+        self.listener = None
+        watched = _WatchedScene(scene, self._on_step)
+        self._cam: CameraControls = CameraInterface(self._cfg.control).open(watched)
+        # the camera interface's events become ours (the runner sets our listener)
+        self._cam.listener = lambda kind, data: self.report(kind, data)
+        self._closed_cmd = False
+        self._presets = vs.presets(scene.workspace(), self._cfg.fov_deg)
+        self._frames: deque[tuple[str, bytes]] = deque(maxlen=max(1, self._cfg.keep_frames))
+        self._shots = 0
+        self.timings: list[dict[str, float]] = []  # one entry per screenshot (benchmarks)
+        self.last_camera: vs.CameraPose | None = None
+        self._dirty = {"cloud", "target", "robot"}
+        self._version = 0  # bumped by every change of the world or the target
+        self._last_shot: tuple[Any, bytes] | None = None
+        self._last_live = 0.0
+        self._last_live_cloud = 0.0
+        self._ended = False
+
+    # ------------------------------------------------------------------ views
+    def views(self) -> list[str]:
+        """The default view first, then the presets, then the simulator's cameras."""
+        out = list(vs.PRESETS)
+        if self._cfg.scene_views:
+            out += [c for c in self._scene.cameras() if c not in out]
+        d = self._cfg.default_view
+        return [d, *(v for v in out if v != d)] if d in out else out
+
+    def camera_for(self, view: str) -> vs.CameraPose:
+        """The camera a view names: a preset, a simulator camera, or ``free:...``."""
+        if view in self._presets:
+            return self._presets[view]
+        if view.startswith("free:"):
+            return vs.parse_free(view, self._cfg.fov_deg)
+        if self._cfg.scene_views and view in self._scene.cameras():
+            return vs.from_frame(self._scene.render(view, 8, 8, depth=False))
+        raise ValueError(f"unknown view {view!r}; views: {', '.join(self.views())}, or "
+                         f"{vs.FREE_HELP}")
+
+    def screenshot(self, view: str | None = None, width: int | None = None,
+                   height: int | None = None) -> Image:
+        cfg = self._cfg
+        view = cfg.default_view if view is None else view
+        cam = self.camera_for(view)
+        w = cfg.width if width is None else int(width)
+        h = cfg.height if height is None else int(height)
+        if not (cfg.min_size <= w <= cfg.max_size and cfg.min_size <= h <= cfg.max_size):
+            raise ValueError(f"screenshot size {w}x{h} is outside {cfg.min_size}.."
+                             f"{cfg.max_size}")
+        key = (self._version, cam, w, h)
+        if self._last_shot is not None and self._last_shot[0] == key:
+            # nothing moved since the last picture from this camera: it is this picture
+            data, timing = self._last_shot[1], {"total_ms": 0.0, "ack_ms": 0.0, "seen_ms": 0.0,
+                                                "capture_ms": 0.0, "cached": 1.0}
+        else:
+            data, timing = self._iface._capture(self, cam, w, h)
+            self._last_shot = (key, data)
+        self.timings.append(timing)
+        self.last_camera = cam
+        self._shots += 1
+        ext = "png" if cfg.image_format == "png" else "jpg"
+        if cfg.keep_frames > 0:
+            safe = view if view in self._presets or not view.startswith("free:") else "free"
+            self._frames.append((f"{self._shots:04d}_{safe}.{ext}", data))
+        return Image(data=data, format=cfg.image_format, label=view)
+
+    def frames(self) -> list[tuple[str, bytes]]:
+        return list(self._frames) if self._cfg.keep_frames > 0 else []
+
+    # ------------------------------------------------------------------ GUI state
+    def _touch(self, *what: str) -> None:
+        self._dirty.update(what)
+        self._version += 1
+        if self._iface._watched():
+            self._sync()
+
+    def _sync(self) -> None:
+        """Push what changed since the last push to the GUI (called before a screenshot, and
+        at once while someone watches)."""
+        if self._ended:
+            return
+        stage = self._iface._stage
+        assert stage is not None
+        dirty, self._dirty = self._dirty, set()
+        if "cloud" in dirty:
+            xyz, rgb = self._cam.point_cloud(self._cfg.points)
+            stage.set_cloud(xyz, rgb)
+        if "target" in dirty:
+            stage.set_target(self._cam.target(), self._closed_cmd)
+        if "robot" in dirty:
+            stage.set_robot(self._cam.robot_pose(), self._scene.gripper_opening())
+
+    def _on_step(self) -> None:
+        """After every control step: feed live viewers (rate-limited); the agent's own page is
+        updated lazily, before its next screenshot."""
+        self._dirty.update(("robot", "cloud"))
+        self._version += 1
+        if not self._iface._watched() or self._cfg.live_hz <= 0:
+            return
+        now = time.monotonic()
+        if now - self._last_live < 1.0 / self._cfg.live_hz:
+            return
+        self._last_live = now
+        stage = self._iface._stage
+        assert stage is not None
+        stage.set_robot(self._scene.eef_pose(), self._scene.gripper_opening())
+        hz = self._cfg.live_cloud_hz
+        if hz > 0 and now - self._last_live_cloud >= 1.0 / hz:
+            self._last_live_cloud = now
+            self._dirty.add("target")
+            self._sync()
+
+    def _authoritative_target(self) -> Pose | None:
+        return None if self._ended else self._cam.target()
+
+    # ------------------------------------------------------------------ primitives
+    def target(self) -> Pose:
+        return self._cam.target()
+
+    def set_target(self, pose: Pose) -> Pose:
+        placed = self._cam.set_target(pose)
+        self._touch("target")
+        return placed
+
+    def set_gripper(self, close: bool) -> None:
+        self._cam.set_gripper(close)
+        self._closed_cmd = bool(close)
+        self._touch("target")
+
+    def execute(self, waypoints: Sequence[Pose] | None = None, max_steps: int = 200,
+                tolerance_m: float = 0.005) -> Feedback:
+        try:
+            return self._cam.execute(waypoints, max_steps, tolerance_m)
+        finally:
+            # the point cloud is refreshed after every execution
+            self._touch("cloud", "robot", "target")
+
+    def robot_pose(self) -> Pose:
+        return self._cam.robot_pose()
+
+    def objects(self) -> list[str]:
+        return self._cam.objects()
+
+    def point_cloud(self, max_points: int = 20000) -> tuple[np.ndarray, np.ndarray]:
+        return self._cam.point_cloud(max_points)
+
+    def object_points(self, name: str) -> np.ndarray:
+        return self._cam.object_points(name)
+
+    def close(self) -> None:
+        if not self._ended:
+            self._ended = True
+            self._cam.close()
+            self._iface._rollout_ended(self)
+
+
+class ViserInterface(Interface):
+    """A browser 3D point-cloud GUI with a virtual target gripper, seen through headless
+    Chromium; the controller and perception of the ``camera`` interface."""
+
+    name: ClassVar[str] = "viser"
+
+    class Config(PluginConfig):
+        host: str = Field(
+            default="127.0.0.1",
+            description="Address the GUI server binds. 127.0.0.1 keeps the live view on this "
+                        "machine; 0.0.0.0 lets others watch (they still cannot move the target).")
+        port: int = Field(
+            default=0, ge=0, le=65535,
+            description="Port of the GUI server; 0 picks a free one (one server per worker).")
+        width: int = Field(default=1280, ge=64, le=4096,
+                           description="Default screenshot width in pixels.")
+        height: int = Field(default=720, ge=64, le=4096,
+                            description="Default screenshot height in pixels.")
+        min_size: int = Field(default=32, ge=16, le=1024,
+                              description="Smallest screenshot width or height a call may ask.")
+        max_size: int = Field(default=2048, ge=64, le=4096,
+                              description="Largest screenshot width or height a call may ask.")
+        image_format: Literal["png", "jpeg"] = Field(
+            default="png", description="Encoding of screenshots (and of the kept frames).")
+        jpeg_quality: int = Field(default=85, ge=30, le=100,
+                                  description="JPEG quality when image_format is jpeg.")
+        default_view: str = Field(
+            default="oblique",
+            description="View of screenshot() when none is named: front, top, side, oblique, "
+                        "a simulator camera, or free:px,py,pz:lx,ly,lz[:fov].")
+        fov_deg: float = Field(default=50.0, ge=10.0, le=120.0,
+                               description="Vertical field of view of the preset views.")
+        scene_views: bool = Field(
+            default=True,
+            description="Also accept the simulator's cameras (e.g. agentview) as views, seen "
+                        "in the GUI from the same pose, so harnesses written for the camera "
+                        "interface keep working.")
+        points: int = Field(default=50000, ge=100, le=2_000_000,
+                            description="Most points of the GUI's point cloud.")
+        point_size: float = Field(default=0.006, gt=0.0, le=0.1,
+                                  description="Side of a drawn point, metres.")
+        grid_cell_m: float = Field(
+            default=0.05, gt=0.0, le=1.0,
+            description="Cell of the metric grid on the workspace floor; every second line is "
+                        "darker and labelled (x and y in metres).")
+        labels: bool = Field(
+            default=True,
+            description="Draw grid tick labels, axis names and the target's coordinates.")
+        gizmo: bool = Field(default=True,
+                            description="Show the transform gizmo on the target gripper.")
+        target_opacity: float = Field(default=0.55, ge=0.1, le=1.0,
+                                      description="Opacity of the target gripper.")
+        keep_frames: int = Field(
+            default=8, ge=0, le=1000,
+            description="Most recent screenshots kept as evidence for frames(); 0 keeps none.")
+        capture: Literal["page", "get_render"] = Field(
+            default="page",
+            description="page: a Playwright screenshot after the page acknowledges the update "
+                        "(fast); get_render: viser renders the canvas on request (slower, no "
+                        "DOM involved).")
+        ack_frames: int = Field(
+            default=2, ge=1, le=10,
+            description="Animation frames waited after the page shows the update's token "
+                        "before the picture is taken.")
+        ack_timeout_s: float = Field(
+            default=30.0, gt=0.0, le=300.0,
+            description="A page that does not acknowledge within this is treated as crashed.")
+        antialias: bool = Field(
+            default=False,
+            description="Multisampled WebGL. Off by default: software WebGL spends about a "
+                        "third of each frame on it.")
+        idle_redraw: bool = Field(
+            default=False,
+            description="Let the agent's page redraw once a second while idle (viser's safety "
+                        "net). Off: an idle page costs no CPU; every update hevo sends, and "
+                        "every screenshot, asks for frames anyway.")
+        restart_tries: int = Field(
+            default=2, ge=0, le=10,
+            description="Times a screenshot replaces a crashed page or browser and tries again "
+                        "before the tool call fails.")
+        prewarm: bool = Field(
+            default=True,
+            description="Start the GUI server and the browser in the background soon after the "
+                        "interface is built (a worker builds it before the simulator's first "
+                        "scene), so the first screenshot does not wait for them. An instance "
+                        "dropped within 0.5 s starts nothing.")
+        live_hz: float = Field(
+            default=5.0, ge=0.0, le=60.0,
+            description="While someone watches, the real gripper's pose is sent this often "
+                        "during execute (0: only after each execute).")
+        live_cloud_hz: float = Field(
+            default=1.0, ge=0.0, le=30.0,
+            description="While someone watches, the point cloud is refreshed this often during "
+                        "execute (0: only after each execute).")
+        chromium: str = Field(default=_browser.CHROMIUM,
+                              description="The Chromium executable (Debian's package).")
+        browser_args: tuple[str, ...] = Field(
+            default=(), description="Extra Chromium flags, after hevo's own.")
+        control: CameraInterface.Config = Field(
+            default_factory=CameraInterface.Config,
+            description="Controller and perception settings, as the camera interface's (its "
+                        "cloud_views feed the point cloud; its views and drawing options are "
+                        "not used here).")
+
+        @model_validator(mode="after")
+        def _sizes(self) -> ViserInterface.Config:
+            if self.width > self.max_size or self.height > self.max_size:
+                raise ValueError("width and height must not exceed max_size")
+            if self.min_size > min(self.width, self.height):
+                raise ValueError("min_size must not exceed width and height")
+            if self.default_view.startswith("free:"):
+                vs.parse_free(self.default_view, self.fov_deg)
+            return self
+
+    config: Config
+
+    def __init__(self, config: PluginConfig | None = None) -> None:
+        super().__init__(config)
+        self._server: Any = None
+        self._stage: vs.Stage | None = None
+        self._browser: _browser.Browser | None = None
+        self._page: _browser.AgentPage | None = None
+        self._agent_id: int | None = None
+        self._ack_html: Any = None
+        self._ack = 0
+        self._lock = threading.RLock()  # the page and server; the rollout and prewarm threads
+        self._active: ViserControls | None = None
+        self._viewers: set[int] = set()
+        self._tokens: dict[int, Any] = {}
+        self.restarts = 0  # pages replaced after a crash (tests and benchmarks read it)
+        self.first_page_s: float | None = None
+        self._prewarm: threading.Thread | None = None
+        self._closed = False
+        self._live: Any = None
+        if self.config.prewarm:
+            self._prewarm = threading.Thread(target=_prewarm, args=(weakref.ref(self),),
+                                             name="hevo-viser-prewarm", daemon=True)
+            self._prewarm.start()
+
+    # ------------------------------------------------------------------ server and page
+    def _warm(self) -> None:
+        try:
+            self._page_ready()
+        except Exception:
+            pass  # the rollout thread tries again and reports what fails
+
+    def _ensure_server(self) -> Any:
+        if self._server is not None:
+            return self._server
+        import viser
+
+        cfg = self.config
+        with _quiet():  # viser prints a banner; stdout may be an MCP stdio channel
+            server = viser.ViserServer(host=cfg.host, port=cfg.port, label="hevo",
+                                       verbose=False)
+        server.gui.configure_theme(show_logo=False, show_share_button=False,
+                                   control_width="small")
+        server.on_client_connect(self._client_connected)
+        server.on_client_disconnect(self._client_disconnected)
+        self._stage = vs.Stage(server, point_size=cfg.point_size, grid_cell_m=cfg.grid_cell_m,
+                               labels=cfg.labels, gizmo=cfg.gizmo,
+                               target_opacity=cfg.target_opacity)
+        self._server = server
+        return server
+
+    def _client_connected(self, client: Any) -> None:
+        # each page learns its own client id from this (hidden) token
+        self._tokens[client.client_id] = client.gui.add_html(
+            f'<span style="display:none">{_CLIENT_TOKEN.format(client.client_id)}</span>')
+        if client.client_id != self._agent_id:
+            self._viewers.add(client.client_id)
+
+    def _client_disconnected(self, client: Any) -> None:
+        self._viewers.discard(client.client_id)
+        self._tokens.pop(client.client_id, None)
+
+    def _watched(self) -> bool:
+        """True while a viewer (any client but the agent's page) is connected."""
+        return bool(self._viewers - {self._agent_id})
+
+    @property
+    def port(self) -> int | None:
+        return None if self._server is None else int(self._server.get_port())
+
+    @property
+    def live_url(self) -> str | None:
+        """Where a person can watch (read-only); None before the server runs."""
+        if self._server is None:
+            return None
+        host = self.config.host
+        if host in ("0.0.0.0", "::", ""):
+            host = socket.gethostname()
+        return f"http://{host}:{self.port}/"
+
+    def _page_ready(self) -> tuple[_browser.AgentPage, int]:
+        """The agent's page, connected and identified; opened (or reopened) as needed."""
+        with self._lock:
+            if self._closed:
+                raise HevoError("the viser interface is closed")
+            self._ensure_server()
+            page = self._page
+            if page is not None and page.alive and self._agent_id is not None and \
+                    self._agent_id in self._server.get_clients():
+                return page, self._agent_id
+            if page is not None:  # it crashed (or its browser did) between two calls
+                self.restarts += 1
+                page.close()
+                self._page = None
+            cfg = self.config
+            if self._browser is None:
+                self._browser = _browser.acquire(cfg.chromium, tuple(cfg.browser_args))
+            t0 = time.monotonic()
+            scripts = (() if cfg.antialias else (_browser.NO_ANTIALIAS,)) + \
+                (() if cfg.idle_redraw else (_browser.NO_HEARTBEAT,))
+            page = self._browser.new_page(cfg.width, cfg.height, scripts)
+            try:
+                page.goto(f"http://127.0.0.1:{self.port}/?fixedDpr=1")
+                page.add_style(HIDE_PANELS_CSS)
+                got = page.wait_for_text(_CLIENT_RE, 0, cfg.ack_timeout_s)
+            except Exception:
+                page.close()
+                raise
+            agent = int(got["groups"][0])
+            self._agent_id = agent
+            self._viewers.discard(agent)
+            client = self._server.get_clients()[agent]
+            self._ack_html = client.gui.add_html('<span style="display:none"></span>')
+            self._page = page
+            if self.first_page_s is None:
+                self.first_page_s = time.monotonic() - t0
+            return page, agent
+
+    def _capture(self, controls: ViserControls, cam: vs.CameraPose, width: int, height: int
+                 ) -> tuple[bytes, dict[str, float]]:
+        """Bring the GUI up to date, point the agent's camera, wait for the page to draw the
+        update, take the picture. Called by :meth:`ViserControls.screenshot`."""
+        cfg = self.config
+        last: Exception | None = None
+        t0 = time.monotonic()
+        for attempt in range(cfg.restart_tries + 1):
+            try:
+                with self._lock:
+                    page, agent = self._page_ready()
+                    t_page = time.monotonic()
+                    controls._sync()
+                    page.set_size(width, height)
+                    client = self._server.get_clients().get(agent)
+                    if client is None:
+                        raise _browser.BrowserCrashed("the agent's page disconnected")
+                    _point(client, cam)
+                    if cfg.capture == "get_render":
+                        data, ack = self._get_render(client, width, height)
+                    else:
+                        self._ack += 1
+                        # a scene change asks viser for frames (its render loop is on demand),
+                        # then the token, which arrives after it, marks the update as drawn
+                        self._stage.tick(self._ack)
+                        token = _ACK_TOKEN.format(self._ack)
+                        self._ack_html.content = f'<span style="display:none">{token}</span>'
+                        t_ack = time.monotonic()
+                        got = page.wait_for_text(token.replace(".", r"\."), cfg.ack_frames,
+                                                 cfg.ack_timeout_s)
+                        t_shot = time.monotonic()
+                        data = page.screenshot(cfg.image_format, cfg.jpeg_quality)
+                        ack = {"ack_ms": (t_shot - t_ack) * 1000, "seen_ms": got["seen_ms"],
+                               "capture_ms": (time.monotonic() - t_shot) * 1000}
+                    total = (time.monotonic() - t0) * 1000
+                    return data, {"total_ms": total, "page_ms": (t_page - t0) * 1000,
+                                  "attempt": attempt, **ack}
+            except _browser.BrowserCrashed as e:
+                last = e
+                self.restarts += 1
+                with self._lock:
+                    if self._page is not None:
+                        self._page.close()
+                    self._page = None
+                    self._agent_id = None
+                controls._dirty.update(("cloud", "target", "robot"))
+        raise RuntimeError(f"screenshot failed: the browser crashed {cfg.restart_tries + 1} "
+                           f"times ({last})")
+
+    def _get_render(self, client: Any, width: int, height: int
+                    ) -> tuple[bytes, dict[str, float]]:
+        import numpy as np
+
+        from . import _geometry as geo
+
+        t = time.monotonic()
+        try:
+            arr = client.get_render(height, width, transport_format="png",
+                                    timeout=self.config.ack_timeout_s)
+        except Exception as e:
+            raise _browser.BrowserCrashed(f"get_render failed: {type(e).__name__}: {e}") from e
+        rgb = np.ascontiguousarray(arr[..., :3])
+        if arr.shape[-1] == 4:  # transparent background -> white, as the page shows it
+            a = arr[..., 3:4].astype(np.float32) / 255.0
+            rgb = (rgb * a + 255.0 * (1.0 - a)).astype(np.uint8)
+        data = geo.encode(rgb, self.config.image_format, self.config.jpeg_quality)
+        ms = (time.monotonic() - t) * 1000
+        return data, {"ack_ms": ms, "seen_ms": ms, "capture_ms": 0.0}
+
+    # ------------------------------------------------------------------ rollouts
+    def open(self, scene: Scene) -> ViserControls:
+        cams = scene.cameras()
+        missing = [v for v in self.config.control.cloud_views if v not in cams]
+        if missing:
+            raise HevoError(
+                f"viser interface wants depth cameras {', '.join(missing)} for its point cloud "
+                f"that scene {scene.info.name!r} does not render; its cameras: {', '.join(cams)}"
+                ". Fix interface.control.cloud_views in the spec")
+        with self._lock:
+            self._ensure_server()
+        if self._active is not None:
+            self._active.close()
+        controls = ViserControls(self, scene)
+        self._active = controls
+        assert self._stage is not None
+        self._stage.begin(f"{scene.info.name}: {scene.info.instruction}", scene.workspace(),
+                          controls._authoritative_target)
+        self._server.initial_camera.position = controls._presets["oblique"].position
+        self._server.initial_camera.look_at = controls._presets["oblique"].look_at
+        self._server.initial_camera.up = (0.0, 0.0, 1.0)
+        # a first picture's worth of state goes out now, drawn while the agent starts
+        controls._sync()
+        self._announce(scene)
+        return controls
+
+    def _announce(self, scene: Scene) -> None:
+        from hevo.core import live
+
+        url = self.live_url
+        if url is not None and live.enabled():
+            self._live = live.announce(url, interface=self.name, task=scene.info.name)
+
+    def _rollout_ended(self, controls: ViserControls) -> None:
+        if self._active is controls:
+            self._active = None
+            if self._stage is not None and self._stage.status is not None:
+                self._stage.status.content += "  \n*rollout ended*"
+
+    def close(self) -> None:
+        """Stop the server and hand the browser back (the last user closes it)."""
+        with self._lock:
+            self._closed = True
+            if self._active is not None:
+                self._active.close()
+            if self._page is not None:
+                self._page.close()
+                self._page = None
+            if self._browser is not None:
+                _browser.release(self._browser)
+                self._browser = None
+            if self._server is not None:
+                # let viser see its clients go before it stops (its callbacks need its pool)
+                deadline = time.monotonic() + 3.0
+                while self._agent_id in self._server.get_clients() and \
+                        time.monotonic() < deadline:
+                    time.sleep(0.02)
+                try:
+                    with _quiet():
+                        self._server.stop()
+                except Exception:
+                    pass
+                self._server = None
+        if self._live is not None:
+            from hevo.core import live
+
+            live.withdraw(self._live)
+            self._live = None
+
+    # ------------------------------------------------------------------ tests, benchmarks
+    def agent_page(self) -> _browser.AgentPage | None:
+        return self._page
+
+    def memory_bytes(self) -> dict[str, int]:
+        """Resident memory of this process and of its browser's processes."""
+        return {"process": _browser.process_rss_bytes(),
+                "browser": self._browser.rss_bytes() if self._browser is not None else 0}
+
+
+#: A built interface waits this long before it starts its server and browser: one that is
+#: dropped at once (a conformance check builds and discards one) starts nothing.
+PREWARM_DELAY_S = 0.5
+
+
+def _prewarm(ref: weakref.ReferenceType[ViserInterface]) -> None:
+    time.sleep(PREWARM_DELAY_S)
+    iface = ref()
+    if iface is not None and not iface._closed and iface._page is None:
+        iface._warm()
+
+
+@contextlib.contextmanager
+def _quiet() -> Iterator[None]:
+    """Send stdout to stderr for a while (a stdio MCP server owns stdout)."""
+    with contextlib.redirect_stdout(sys.stderr):
+        yield
+
+
+def _point(client: Any, cam: vs.CameraPose) -> None:
+    """Point a client's camera (viser orients it from position, look-at and up)."""
+    c = client.camera
+    c.position = cam.position
+    c.look_at = cam.look_at
+    # up last: an intermediate pose may look along the old up; the client restores the
+    # position when its up changes, so the final pose is the one asked for
+    c.up_direction = cam.up
+    c.fov = math.radians(cam.fov_deg)
+
+
+__all__ = ["ViserControls", "ViserInterface"]

@@ -1,0 +1,77 @@
+"""Optimizer ``codex``: the Codex CLI revises the harness in the challenger's worktree.
+
+``codex exec --json`` runs with the worktree as its working directory, its shell sandboxed to
+``workspace-write`` (it edits the worktree with its own tools, ``apply_patch`` and the shell, and
+can read the evidence anywhere on disk but write nowhere else), telemetry and plugins off, and a
+``CODEX_HOME`` kept under the run directory so that repair tries (and, with ``session:
+campaign``, later rounds) resume the same Codex session. See :mod:`._agentic` for the
+instructions, the repair loop and how the commit is landed.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from hevo.plugins.agents._cli import CliProcess, find_binary, wait_for_exit
+from hevo.plugins.agents.codex import CodexEvents, CodexSettings, session_log_usage
+from pydantic import Field
+
+from ._agentic import AgenticOptimizer, AgenticSettings, CliRun
+
+
+class CodexOptimizer(AgenticOptimizer):
+    """Codex as the optimizer agent (the paper's setting)."""
+
+    name = "codex"
+    cli = "codex"
+
+    class Config(CodexSettings, AgenticSettings):
+        sandbox: Literal["read-only", "workspace-write", "danger-full-access"] = Field(
+            "workspace-write", description=(
+                "Sandbox of Codex's shell and edits: `workspace-write` lets it change only the "
+                "worktree (and temp folders), with no network."))
+
+    config: Config
+
+    def preflight(self) -> None:
+        from hevo.plugins.agents._cli import api_key
+
+        find_binary(self.config.binary, "codex")
+        api_key(self.config.api_key_env, "codex")
+
+    def argv(self, binary: str, resume: str | None) -> list[str]:
+        c = self.config
+        head = [binary, "exec", "resume"] if resume else [binary, "exec"]
+        args = [*head, "--json", "--skip-git-repo-check", "--ignore-user-config",
+                "--ignore-rules", *c.common_args(), "-c", f'sandbox_mode="{c.sandbox}"',
+                *c.extra_args]
+        return [*args, resume, "-"] if resume else [*args, "-"]
+
+    def run_cli(self, prompt: str, *, worktree: Path, evidence_dir: Path, home: Path,
+                attempt_dir: Path, resume: str | None, deadline: float) -> CliRun:
+        binary = find_binary(self.config.binary, "codex")
+        _, before = session_log_usage(home)
+        events = CodexEvents()
+        env = self.config.env(home)
+        env["PYTHONDONTWRITEBYTECODE"] = "1"
+        cli = CliProcess(self.argv(binary, resume), cwd=worktree, env=env, stdin_text=prompt,
+                         transcript=attempt_dir / "transcript.jsonl",
+                         stderr_path=attempt_dir / "stderr.txt")
+        try:
+            finished = wait_for_exit(cli, events, deadline)
+        finally:
+            cli.kill()
+            cli.close()
+        events.flush()
+        logged, ids = session_log_usage(home, exclude=frozenset(before))
+        usage = events.usage if events.completed else logged
+        errors = list(events.errors)
+        if cli.returncode not in (0, None) and finished and not events.completed:
+            errors.append(f"codex exited with code {cli.returncode}: "
+                          f"{(events.errors or [cli.stderr_tail(600) or 'no output'])[-1]}")
+        return CliRun(usage=usage, final_message=events.messages[-1] if events.messages and
+                      events.completed else "", session_id=events.thread_id or resume,
+                      errors=errors, exit_code=cli.returncode, timed_out=not finished,
+                      detail={"responses": len(ids), "commands": events.commands,
+                              "files_changed": sorted(set(events.file_changes))})

@@ -1,0 +1,132 @@
+"""The ``hevo`` console script, run as installed (subprocess): help, plugins, schema, status,
+init. Its start-up time is measured in benchmarks/bench_cli.py, not asserted here."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from conftest import FakeCampaign
+from hevo.core.harness import git
+
+Cli = Callable[..., Any]
+
+
+def test_help(hevo_cli: Cli) -> None:
+    res = hevo_cli("--help")
+    assert res.returncode == 0
+    for cmd in ("run", "validate", "status", "plugins", "schema", "init", "report"):
+        assert cmd in res.stdout
+    assert hevo_cli().returncode == 0  # no command: the help, not an error
+    assert hevo_cli("--version").stdout.startswith("hevo ")
+
+
+def test_help_imports_nothing_heavy() -> None:
+    import subprocess
+    import sys
+
+    # (importing hevo.core.cli runs hevo.core's __init__, which imports pydantic and pluggy)
+    code = ("import sys\nfrom hevo.core.cli import main\n"
+            "try:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
+            "print(sorted(m for m in ('numpy', 'rich', 'yaml', 'mujoco', 'robosuite') "
+            "if m in sys.modules))")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert res.stdout.strip().splitlines()[-1] == "[]"
+
+
+def test_unknown_command_is_a_usage_error(hevo_cli: Cli) -> None:
+    res = hevo_cli("frobnicate")
+    assert res.returncode == 2 and "invalid choice" in res.stderr
+
+
+def test_plugins(hevo_cli: Cli) -> None:
+    res = hevo_cli("plugins")
+    assert res.returncode == 0, res.stderr
+    rows = [line for line in res.stdout.splitlines() if "│" in line]
+    names = {cells[1] for cells in ([c.strip() for c in r.split("│")[1:-1]] for r in rows)
+             if len(cells) >= 2}
+    assert {"champion_challenger", "paired_test", "unconditional", "local", "fake",
+            "fake_agent", "fake_opt"} <= names
+    assert "task agent" in res.stdout and "(HEVO_PLUGINS)" in res.stdout
+
+
+def test_schema(hevo_cli: Cli) -> None:
+    res = hevo_cli("schema")
+    assert res.returncode == 0, res.stderr
+    schema = json.loads(res.stdout)
+    props = schema["properties"]
+    for section in ("simulator", "interface", "agent", "optimizer", "selector", "executor"):
+        assert "oneOf" in props[section], section
+    variants = {v["properties"]["type"]["const"]: v for v in props["selector"]["oneOf"]}
+    assert set(variants) >= {"champion_challenger", "paired_test", "unconditional"}
+    paired = variants["paired_test"]
+    assert paired["additionalProperties"] is False and paired["required"][0] == "type"
+    assert paired["properties"]["alpha"]["exclusiveMaximum"] == 1
+    assert paired["properties"]["alpha"]["description"]
+    agents = {v["properties"]["type"]["const"] for v in props["agent"]["oneOf"]}
+    assert "fake_agent" in agents
+    assert {"name", "rounds", "train", "results_dir"} <= set(schema["required"])
+
+
+def test_schema_validates_a_real_spec(hevo_cli: Cli,
+                                      fake_campaign: Callable[..., FakeCampaign]) -> None:
+    jsonschema = __import__("pytest").importorskip("jsonschema")
+    import yaml
+
+    schema = json.loads(hevo_cli("schema").stdout)
+    c = fake_campaign()
+    jsonschema.validate(yaml.safe_load(c.spec_path.read_text()), schema)
+    bad = yaml.safe_load(c.spec_path.read_text())
+    bad["selector"] = {"type": "paired_test", "alhpa": 0.1}
+    with __import__("pytest").raises(jsonschema.ValidationError):
+        jsonschema.validate(bad, schema)
+
+
+def test_status(hevo_cli: Cli, fake_campaign: Callable[..., FakeCampaign]) -> None:
+    c = fake_campaign(rounds=2)
+    result = c.run()
+    res = hevo_cli("status", c.run_dir, "--json")
+    assert res.returncode == 0, res.stderr
+    st = json.loads(res.stdout)
+    assert st["name"] == "fake-demo" and st["selector"] == "champion_challenger"
+    assert st["b"] == 4 and st["rounds_planned"] == 2 and st["finished"] is True
+    assert st["baseline"] == result.baseline and st["champion"] == result.champion
+    assert st["baseline_successes"] == 0
+    assert [(r["round"], r["promoted"]) for r in st["rounds"]] == [(1, True), (2, False)]
+    assert st["rollouts_run"] == 4 + 2 * 4 + 2 and st["rollouts_retried"] == 0
+    assert st["heldout"] == [{"node": "final champion", "commit": result.champion,
+                              "successes": 2, "n": 2}]
+    text = hevo_cli("status", c.run_dir)
+    assert text.returncode == 0 and "finished" in text.stdout and "promoted" in text.stdout
+
+
+def test_status_of_a_folder_that_is_not_a_run(hevo_cli: Cli, tmp_path: Path) -> None:
+    res = hevo_cli("status", tmp_path, "--json")
+    assert res.returncode == 2 and "is not a run directory (no journal.jsonl)" in res.stderr
+    assert "Traceback" not in res.stderr
+
+
+def test_init(hevo_cli: Cli, tmp_path: Path) -> None:
+    dest = tmp_path / "h"
+    res = hevo_cli("init", dest)
+    assert res.returncode == 0, res.stderr
+    assert "initialised harness repository" in res.stdout
+    assert (dest / "harness.yaml").is_file() and (dest / "tools.py").is_file()
+    assert git(dest, "rev-list", "--count", "HEAD") == "1"
+    assert git(dest, "status", "--porcelain") == ""
+    assert git(dest, "branch", "--show-current") == "main"
+    again = hevo_cli("init", dest)
+    assert again.returncode == 2 and "exists and is not empty" in again.stderr
+    nope = hevo_cli("init", tmp_path / "x", "--from", "no_such_harness")
+    assert nope.returncode == 2 and "no shipped harness 'no_such_harness'" in nope.stderr
+    assert "available: baseline" in nope.stderr
+
+
+def test_init_from_a_harness_folder(hevo_cli: Cli, tmp_path: Path) -> None:
+    from conftest import FAKE_HARNESS
+
+    res = hevo_cli("init", tmp_path / "f", "--from", FAKE_HARNESS)
+    assert res.returncode == 0, res.stderr
+    assert "grasp_offset" in (tmp_path / "f" / "harness.yaml").read_text()

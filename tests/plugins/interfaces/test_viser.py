@@ -1,0 +1,421 @@
+"""The viser interface in a real headless Chromium over real robosuite scenes: pixels, the
+contract, viewers that cannot move the target, crash recovery, and a campaign that runs with it.
+
+One simulator and one interface (one browser) serve the whole module, as in a worker."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+import urllib.request
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+pytest.importorskip("viser")
+pytest.importorskip("playwright")
+pytest.importorskip("robosuite")
+pytest.importorskip("cv2")
+if not Path("/usr/bin/chromium").exists():
+    pytest.skip("Debian's chromium is not installed (/usr/bin/chromium); apt-get install -y "
+                "chromium (CI does)", allow_module_level=True)
+
+import cv2  # noqa: E402
+from hevo.core import Case, Pose  # noqa: E402
+from hevo.plugins.interfaces import _browser  # noqa: E402
+from hevo.plugins.interfaces import _geometry as geo  # noqa: E402
+from hevo.plugins.interfaces._viser_scene import CameraPose, presets  # noqa: E402
+from hevo.plugins.interfaces.viser import ViserInterface  # noqa: E402
+from hevo.testing import InterfaceContract  # noqa: E402
+
+W, H = 640, 360
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def sim() -> Any:
+    from hevo.plugins.simulators.robosuite import RobosuiteSimulator
+
+    s = RobosuiteSimulator(RobosuiteSimulator.Config(tasks=("lift",)))
+    yield s
+    s.close()
+
+
+@pytest.fixture(scope="module")
+def iface() -> Any:
+    i = ViserInterface(ViserInterface.Config(width=W, height=H, points=30000))
+    yield i
+    i.close()
+    assert _browser.shared() is None, "the last interface must close the browser"
+
+
+def decode(data: bytes) -> np.ndarray:
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    assert img is not None, "not a picture"
+    return img[:, :, ::-1]  # RGB
+
+
+def magenta(img: np.ndarray) -> np.ndarray:
+    """Pixels of the target gripper's colour (translucent magenta over anything)."""
+    r, g, b = (img[..., i].astype(int) for i in range(3))
+    return (r - g > 50) & (b - g > 50)
+
+
+def window(mask: np.ndarray, uv: np.ndarray, r: int) -> float:
+    u, v = int(round(uv[0])), int(round(uv[1]))
+    h, w = mask.shape
+    sub = mask[max(0, v - r):min(h, v + r + 1), max(0, u - r):min(w, u + r + 1)]
+    return float(sub.mean()) if sub.size else 0.0
+
+
+def nearest(mask: np.ndarray, uv: np.ndarray) -> float:
+    """Distance in pixels from ``uv`` to the nearest pixel of ``mask``."""
+    v, u = np.nonzero(mask)
+    return float(np.hypot(u - uv[0], v - uv[1]).min()) if len(u) else float("inf")
+
+
+def client_camera(iface: ViserInterface) -> tuple[np.ndarray, np.ndarray, float]:
+    """The camera the agent's page reports it used: rotation (OpenCV camera-to-world),
+    position, vertical fov (radians)."""
+    c = iface._server.get_clients()[iface._agent_id].camera
+    return geo.quat_to_mat(c.wxyz), np.asarray(c.position, float), float(c.fov)
+
+
+def project_with(rot: np.ndarray, pos: np.ndarray, fov: float, p: Any) -> np.ndarray:
+    pc = (np.asarray(p, float) - pos) @ rot
+    f = 0.5 * H / np.tan(fov / 2)
+    return np.array([f * pc[0] / pc[2] + W / 2, f * pc[1] / pc[2] + H / 2])
+
+
+def palm(pose: Pose) -> np.ndarray:
+    """World position of the hand's palm centre (6.5 cm behind the tool centre point)."""
+    return np.asarray(pose.pos) + geo.quat_to_mat(pose.quat) @ np.array([0.0, 0.0, -0.065])
+
+
+# --------------------------------------------------------------------------- cheap checks
+
+
+def test_config_is_strict_and_described() -> None:
+    fields = ViserInterface.Config.model_fields
+    assert all(f.description for f in fields.values()), [k for k, f in fields.items()
+                                                         if not f.description]
+    with pytest.raises(ValueError):
+        ViserInterface.Config(widht=100)  # type: ignore[call-arg]
+    with pytest.raises(ValueError):
+        ViserInterface.Config(default_view="free:1,2:3")
+
+
+def test_import_is_cheap() -> None:
+    code = ("import sys, hevo.plugins.interfaces.viser as v; "
+            "print(sorted(m for m in ('viser', 'playwright', 'robosuite', 'cv2') "
+            "if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True)
+    assert out.stdout.strip() == "[]"
+
+
+def test_presets_project_the_workspace_inside_the_picture() -> None:
+    ws = ((-0.4, -0.4, 0.8), (0.4, 0.4, 1.25))
+    corners = np.array([[x, y, 0.8] for x in (-0.4, 0.4) for y in (-0.4, 0.4)])
+    for name, cam in presets(ws).items():
+        uv, front = cam.project(corners, W, H)
+        assert front.all(), name
+        assert np.all(uv[:, 1] > -0.1 * H) and np.all(uv[:, 1] < 1.1 * H), (name, uv)
+    with pytest.raises(ValueError):
+        CameraPose((0, 0, 1), (0, 0, 0), up=(0, 0, 1))  # looking along up
+
+
+# --------------------------------------------------------------------------- the contract
+
+
+class TestViserContract(InterfaceContract):
+    screenshot_size = (64, 48)
+
+    @pytest.fixture
+    def interface(self, iface: ViserInterface) -> ViserInterface:
+        return iface
+
+    @pytest.fixture
+    def simulator(self, sim: Any) -> Any:
+        return sim
+
+
+# --------------------------------------------------------------------------- pixels
+
+
+def test_point_cloud_is_drawn_where_the_objects_are(iface: ViserInterface, sim: Any) -> None:
+    scene = sim.open(Case(task="lift", seed=3))
+    c = iface.open(scene)
+    try:
+        img = decode(c.screenshot("top").data)
+        assert img.shape == (H, W, 3)
+        cam = c.camera_for("top")
+        lo, hi = scene.workspace()
+        box = np.array([[x, y, lo[2]] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])])
+        uv, _ = cam.project(box, W, H)
+        u0, v0 = np.clip(uv.min(0).astype(int), 0, [W, H])
+        u1, v1 = np.clip(uv.max(0).astype(int), 0, [W, H])
+        table = img[v0:v1, u0:u1]
+        # white background everywhere but where the (light grey) table's points are drawn
+        assert (np.abs(table.astype(int) - 255).sum(-1) > 12).mean() > 0.5
+        cube = scene.object_position("cube")  # privileged ground truth
+        cu, cv = cam.project([cube], W, H)[0][0]
+        r, g, b = (img[int(cv) - 3:int(cv) + 4, int(cu) - 3:int(cu) + 4, i].astype(int)
+                   for i in range(3))
+        assert ((r - g > 60) & (r - b > 60)).mean() > 0.5, "the red cube's points are not drawn"
+        assert (np.abs(img[:20, :20].astype(int) - 255).sum(-1) < 6).all(), \
+            "viser's panels must be hidden (the corner shows the white background)"
+    finally:
+        c.close()
+
+
+def test_target_appears_where_its_pose_projects_after_a_move(iface: ViserInterface,
+                                                             sim: Any) -> None:
+    scene = sim.open(Case(task="lift", seed=1))
+    c = iface.open(scene)
+    try:
+        start = c.robot_pose()
+        a = Pose((0.15, -0.2, 1.05), start.quat)
+        b = Pose((-0.15, 0.2, 0.95), start.quat)
+        c.set_target(a)
+        img_a = magenta(decode(c.screenshot("oblique").data))
+        rot, pos, fov = client_camera(iface)
+        pa, pb = project_with(rot, pos, fov, palm(a)), project_with(rot, pos, fov, palm(b))
+        # the page's own camera agrees with the preset hevo computed
+        ours, _ = c.camera_for("oblique").project(np.array([palm(a)]), W, H)
+        assert np.abs(ours[0] - pa).max() < 3.0, (ours, pa)
+        assert window(img_a, pa, 6) > 0.3, "no target gripper at its pose"
+        assert window(img_a, pb, 6) < 0.05
+        c.set_target(b)
+        img_b = magenta(decode(c.screenshot("oblique").data))
+        assert window(img_b, pb, 6) > 0.3, "the moved target is not drawn at its new pose"
+        assert window(img_b, pa, 6) < 0.05, "the old target pose is still drawn"
+    finally:
+        c.close()
+
+
+def test_views_sizes_free_pose_and_unknown_view(iface: ViserInterface, sim: Any) -> None:
+    scene = sim.open(Case(task="lift", seed=0))
+    c = iface.open(scene)
+    try:
+        assert {"front", "top", "side", "oblique", "agentview"} <= set(c.views())
+        im = c.screenshot("free:1.2,0.0,1.4:0,0,0.85:40", 200, 120)
+        assert decode(im.data).shape == (120, 200, 3)
+        again = c.screenshot("free:1.2,0.0,1.4:0,0,0.85:40", 200, 120)
+        assert again.data == im.data and c.timings[-1].get("cached"), \
+            "an unchanged scene and camera should not be drawn again"
+        with pytest.raises(ValueError, match="unknown view"):
+            c.screenshot("nowhere")
+        with pytest.raises(ValueError):
+            c.screenshot("front", 5000, 100)
+    finally:
+        c.close()
+
+
+def test_execute_refreshes_the_cloud_and_moves_the_real_gripper(iface: ViserInterface,
+                                                                 sim: Any) -> None:
+    scene = sim.open(Case(task="lift", seed=2))
+    c = iface.open(scene)
+    try:
+        before = decode(c.screenshot("front").data)
+        p = c.robot_pose()
+        c.set_target(Pose((p.pos[0] + 0.12, p.pos[1] - 0.1, p.pos[2] - 0.08), p.quat))
+        fb = c.execute(max_steps=80)
+        assert fb.steps > 0
+        c.set_target(Pose((0.15, 0.15, 1.1), p.quat))  # away, so it hides nothing
+        after = decode(c.screenshot("front").data)
+        diff = np.abs(after.astype(int) - before.astype(int)).sum(-1) > 40
+        assert diff.mean() > 0.01, "the arm moved but the picture did not change"
+        r, g, b = (after[..., i].astype(int) for i in range(3))
+        cyan = (g - r > 60) & (b - r > 60)  # the real gripper, shaded
+        rot, pos, fov = client_camera(iface)
+        assert nearest(cyan, project_with(rot, pos, fov, palm(fb.pose))) < 6.0, \
+            "the real gripper (cyan) is not drawn at its pose"
+    finally:
+        c.close()
+
+
+# --------------------------------------------------------------------------- live view
+
+
+def test_viewers_see_the_scene_but_cannot_move_the_target(iface: ViserInterface, sim: Any
+                                                          ) -> None:
+    import asyncio
+
+    from viser import _messages
+
+    scene = sim.open(Case(task="lift", seed=4))
+    c = iface.open(scene)
+    viewer = None
+    try:
+        c.screenshot()
+        url = iface.live_url
+        assert url and url.startswith("http://127.0.0.1:")
+        assert b"<html" in urllib.request.urlopen(url, timeout=10).read().lower()
+        want = c.set_target(Pose((0.1, 0.1, 1.0), c.robot_pose().quat))
+        br = iface._browser
+        assert br is not None
+        viewer = br.new_page(480, 320)
+        viewer.goto(url)
+        got = viewer.wait_for_text(r"hevo-client-(\d+)\.", 0, 30)
+        vid = int(got["groups"][0])
+        assert vid != iface._agent_id
+        assert iface._watched()
+        # what a drag of the gizmo in the viewer's browser sends (viser's own handler runs)
+        msg = _messages.TransformControlsUpdateMessage(
+            name="/target_gizmo", wxyz=(1.0, 0.0, 0.0, 0.0), position=(-0.3, -0.3, 0.9))
+        server = iface._server
+        fut = asyncio.run_coroutine_threadsafe(
+            server.scene._handle_transform_controls_updates(vid, msg),
+            server.get_event_loop())
+        fut.result(10)
+        assert c.target() == want, "a viewer moved the target"
+        g = iface._stage.gizmo
+        assert np.allclose(g.position, want.pos) and np.allclose(g.wxyz, want.quat), \
+            "the gizmo did not snap back"
+        img = magenta(decode(c.screenshot("oblique").data))
+        rot, pos, fov = client_camera(iface)
+        assert window(img, project_with(rot, pos, fov, palm(want)), 6) > 0.3
+        # a viewer connected: moves reach the GUI at once, without a screenshot
+        c.set_target(Pose((0.0, -0.1, 1.0), want.quat))
+        assert np.allclose(g.position, (0.0, -0.1, 1.0))
+    finally:
+        if viewer is not None:
+            viewer.close()
+        c.close()
+
+
+def test_live_view_is_announced(iface: ViserInterface, sim: Any, tmp_path: Path,
+                                monkeypatch: pytest.MonkeyPatch) -> None:
+    from hevo.core import live
+
+    monkeypatch.setenv(live.LIVE_ENV, str(tmp_path))
+    live.set_context(case="lift:5", label="champion-r0")
+    try:
+        c = iface.open(sim.open(Case(task="lift", seed=5)))
+        views = live.read_views(tmp_path)
+        assert [v.url for v in views] == [iface.live_url]
+        assert views[0].case == "lift:5" and views[0].pid == os.getpid()
+        c.close()
+    finally:
+        live.set_context()
+
+
+# --------------------------------------------------------------------------- crashes
+
+
+def test_a_crashed_browser_is_restarted_and_the_rollout_goes_on(iface: ViserInterface,
+                                                                sim: Any) -> None:
+    scene = sim.open(Case(task="lift", seed=6))
+    c = iface.open(scene)
+    try:
+        c.screenshot()
+        br = iface._browser
+        assert br is not None
+        launches, restarts = br.launches, iface.restarts
+        pid = br.main_pid()
+        assert pid is not None
+        os.kill(pid, signal.SIGKILL)  # Chromium's browser process, which this test started
+        deadline = time.monotonic() + 10
+        while br.connected and time.monotonic() < deadline:
+            time.sleep(0.05)
+        p = c.robot_pose()
+        c.set_target(Pose((p.pos[0], p.pos[1] + 0.05, p.pos[2]), p.quat))
+        img = decode(c.screenshot("oblique").data)
+        assert img.shape == (H, W, 3)
+        assert br.launches == launches + 1 and iface.restarts > restarts
+        # a renderer crash: the page is replaced, the browser kept
+        page = iface.agent_page()
+        assert page is not None
+        page.crash()
+        c.set_target(Pose((p.pos[0], p.pos[1] - 0.05, p.pos[2]), p.quat))
+        assert decode(c.screenshot("front").data).shape == (H, W, 3)
+        assert br.launches == launches + 1
+        assert c.execute(max_steps=5).steps >= 1  # the episode goes on
+    finally:
+        c.close()
+
+
+# --------------------------------------------------------------------------- a campaign
+
+PLUGIN = textwrap.dedent('''
+    """Registers robosuite, viser and the scripted agent unless hevo's builtins already do."""
+    from hevo.core import hookimpl
+    from hevo.plugins import builtin
+
+
+    def _missing(hook, cls):
+        return [] if any(c.name == cls.name for c in hook()) else [cls]
+
+
+    @hookimpl
+    def hevo_register_simulators():
+        from hevo.plugins.simulators.robosuite import RobosuiteSimulator
+        return _missing(builtin.hevo_register_simulators, RobosuiteSimulator)
+
+
+    @hookimpl
+    def hevo_register_interfaces():
+        from hevo.plugins.interfaces.viser import ViserInterface
+        return _missing(builtin.hevo_register_interfaces, ViserInterface)
+
+
+    @hookimpl
+    def hevo_register_agents():
+        from hevo.plugins.agents.scripted import ScriptedAgent
+        return _missing(builtin.hevo_register_agents, ScriptedAgent)
+''')
+
+
+@pytest.fixture
+def viser_plugins(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    (tmp_path / "hevo_viser_testplugins.py").write_text(PLUGIN)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(
+        [str(tmp_path), *filter(None, [os.environ.get("PYTHONPATH")])]))
+    monkeypatch.setenv("HEVO_PLUGINS", "hevo.testing.plugin,hevo_viser_testplugins")
+
+
+def test_a_campaign_with_the_viser_interface_and_the_scripted_agent(
+        tmp_path: Path, viser_plugins: None) -> None:
+    from hevo.core.campaign import Campaign
+    from hevo.core.plugins import Registry
+    from hevo.core.spec import load_spec
+
+    spec_file = tmp_path / "viser.yaml"
+    spec_file.write_text(textwrap.dedent(f"""
+        name: viser-smoke
+        harness: {{repo: {tmp_path / 'harness'}, ref: main, init_from: baseline}}
+        simulator: {{type: robosuite, tasks: [lift]}}
+        interface: {{type: viser, width: 640, height: 360, points: 20000}}
+        agent: {{type: scripted}}
+        optimizer: {{type: fake_opt}}
+        selector: {{type: unconditional}}
+        executor: {{type: local, workers: 1}}
+        train: {{cases: ["lift:0"]}}
+        rounds: 0
+        rollout: {{time_limit_s: 240, max_turns: 80}}
+        results_dir: {tmp_path / 'run'}
+    """))
+    reg = Registry()
+    spec = load_spec(spec_file, registry=reg)
+    Campaign(spec, reg=reg).run()
+    records = list((tmp_path / "run" / "rollouts").glob("*/*.json"))
+    assert len(records) == 1, records
+    r = json.loads(records[0].read_text())
+    assert r["exit_reason"] == "done", (r["exit_reason"], r.get("error"))
+    shots = [e for e in r["timeline"] if e.get("name") == "screenshot"]
+    assert shots and not shots[0]["is_error"], shots[:1]
+    frames = [tmp_path / "run" / f for f in r["frames"]]
+    assert frames and all(f.exists() for f in frames)
+    img = decode(frames[0].read_bytes())
+    assert img.shape == (256, 256, 3)  # the baseline harness's screenshot size
+    assert (np.abs(img.astype(int) - 255).sum(-1) > 12).mean() > 0.2, "an empty picture"
