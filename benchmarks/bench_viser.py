@@ -152,11 +152,11 @@ def main() -> None:
         assert not res.is_error, res
         return controls, session, bridge, client, time.perf_counter() - t
 
-    controls, session, bridge, client, first = rollout_first(0)
+    controls, _, bridge, client, first = rollout_first(0)
     out["first_screenshot_cold_s"] = round(first, 2)
     out["first_screenshot_cold_since_build_s"] = round(time.perf_counter() - t_build, 2)
     xyz, _ = controls.point_cloud(args.points)
-    out["points"] = int(len(xyz))
+    out["points"] = len(xyz)
 
     # screenshot after a scene update, through MCP
     lat: list[float] = []
@@ -216,7 +216,7 @@ def main() -> None:
     controls.close()
 
     # a later rollout in the same worker: browser and page are reused
-    controls, session, bridge, client, first = rollout_first(1)
+    controls, _, bridge, client, first = rollout_first(1)
     out["first_screenshot_warm_s"] = round(first, 2)
     client.close()
     bridge.stop()

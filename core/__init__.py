@@ -1,55 +1,116 @@
 """hevo's control plane and the contracts every plugin implements.
 
-Plugins, third-party ones included, import only from here.
+Plugins, third-party ones included, import only from here. Names load on first use.
 """
 
 from __future__ import annotations
 
-from .contracts import (
-    Controls,
-    Executor,
-    Feedback,
-    Frame,
-    Image,
-    Interface,
-    Optimizer,
-    Plugin,
-    PluginConfig,
-    Pose,
-    ProposalRequest,
-    RolloutJob,
-    Scene,
-    Selector,
-    Simulator,
-    TaskAgent,
-    TaskInfo,
-)
-from .errors import (
-    BudgetExceeded,
-    GateError,
-    HarnessError,
-    HevoError,
-    PluginError,
-    ResumeError,
-    SpecError,
-)
-from .hookspecs import hookimpl
-from .models import (
-    Case,
-    CaseSet,
-    Decision,
-    Evaluation,
-    ExitReason,
-    GateResult,
-    Proposal,
-    RejectedEntry,
-    Rollout,
-    Round,
-    TimelineEvent,
-    Usage,
-)
-from .session import AgentSession
-from .tools import Tool, Toolbox, ToolError, ToolResult
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from .contracts import (
+        Controls,
+        Executor,
+        Feedback,
+        Frame,
+        Image,
+        Interface,
+        Optimizer,
+        Plugin,
+        PluginConfig,
+        Pose,
+        ProposalRequest,
+        RolloutJob,
+        Scene,
+        Selector,
+        Simulator,
+        TaskAgent,
+        TaskInfo,
+    )
+    from .errors import (
+        BudgetExceeded,
+        GateError,
+        HarnessError,
+        HevoError,
+        PluginError,
+        ResumeError,
+        SpecError,
+    )
+    from .hookspecs import hookimpl
+    from .models import (
+        Case,
+        CaseSet,
+        Decision,
+        Evaluation,
+        ExitReason,
+        GateResult,
+        Proposal,
+        RejectedEntry,
+        Rollout,
+        Round,
+        TimelineEvent,
+        Usage,
+    )
+    from .session import AgentSession
+    from .tools import Tool, Toolbox, ToolError, ToolResult
+
+_WHERE = {
+    "AgentSession": "session",
+    "BudgetExceeded": "errors",
+    "Case": "models",
+    "CaseSet": "models",
+    "Controls": "contracts",
+    "Decision": "models",
+    "Evaluation": "models",
+    "Executor": "contracts",
+    "ExitReason": "models",
+    "Feedback": "contracts",
+    "Frame": "contracts",
+    "GateError": "errors",
+    "GateResult": "models",
+    "HarnessError": "errors",
+    "HevoError": "errors",
+    "Image": "contracts",
+    "Interface": "contracts",
+    "Optimizer": "contracts",
+    "Plugin": "contracts",
+    "PluginConfig": "contracts",
+    "PluginError": "errors",
+    "Pose": "contracts",
+    "Proposal": "models",
+    "ProposalRequest": "contracts",
+    "RejectedEntry": "models",
+    "ResumeError": "errors",
+    "Rollout": "models",
+    "RolloutJob": "contracts",
+    "Round": "models",
+    "Scene": "contracts",
+    "Selector": "contracts",
+    "Simulator": "contracts",
+    "SpecError": "errors",
+    "TaskAgent": "contracts",
+    "TaskInfo": "contracts",
+    "TimelineEvent": "models",
+    "Tool": "tools",
+    "ToolError": "tools",
+    "ToolResult": "tools",
+    "Toolbox": "tools",
+    "Usage": "models",
+    "hookimpl": "hookspecs",
+}
+
+
+def __getattr__(name: str) -> Any:
+    # lazy: `hevo --help` must not pay for pydantic and pluggy
+    mod = _WHERE.get(name)
+    if mod is None:
+        raise AttributeError(f"module 'hevo.core' has no attribute {name!r}")
+    import importlib
+
+    value = getattr(importlib.import_module(f".{mod}", __name__), name)
+    globals()[name] = value
+    return value
+
 
 __version__ = "0.1.0"
 

@@ -405,7 +405,6 @@ __all__ = [
     "Controls",
     "Executor",
     "Feedback",
-    "Field",
     "Frame",
     "Image",
     "Interface",

@@ -79,8 +79,10 @@ def announce(url: str, **info: Any) -> LiveView:
 
     Called by interfaces from :meth:`~hevo.core.Interface.open` when :func:`enabled`."""
     known = {k: str(v) for k, v in {**_CONTEXT, **info}.items()
-             if k in LiveView.__dataclass_fields__ and k not in ("url", "pid", "started")}
-    view = LiveView(url=url, pid=os.getpid(), **known)
+             if k in ("case", "label", "task", "interface")}
+    view = LiveView(url=url, pid=os.getpid(), case=known.get("case", ""),
+                    label=known.get("label", ""), task=known.get("task", ""),
+                    interface=known.get("interface", ""))
     d = live_dir()
     if d is not None:
         from .journal import atomic_write

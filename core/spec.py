@@ -20,7 +20,6 @@ KIND_OF_SECTION = {
     "selector": "selector",
     "executor": "executor",
 }
-DEFAULT_PROTECTED = ("harness.yaml:schema_version",)
 
 
 class _Strict(BaseModel):

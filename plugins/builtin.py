@@ -24,9 +24,12 @@ def hevo_register_executors() -> list[type[Any]]:
 
 @hookimpl
 def hevo_register_simulators() -> list[type[Any]]:
+    from .simulators.libero import LiberoSimulator
+    from .simulators.pybullet import PybulletSimulator
+    from .simulators.robocasa import RobocasaSimulator
     from .simulators.robosuite import RobosuiteSimulator
 
-    return [RobosuiteSimulator]
+    return [RobosuiteSimulator, LiberoSimulator, PybulletSimulator, RobocasaSimulator]
 
 
 @hookimpl

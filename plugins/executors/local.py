@@ -46,6 +46,7 @@ def _worker_main(conn: Connection) -> None:
             break
         if job is None:
             break
+        conn.send("started")  # the rollout's clock starts now, not while the worker spawned
         rollout = run_rollout(job)
         conn.send(rollout.model_dump_json())
     world().close()
@@ -144,7 +145,8 @@ class LocalExecutor(Executor):
                         self._slots.append(slot)
                     slot.job, slot.attempt = job, attempt
                     slot.started = time.monotonic()
-                    slot.deadline = slot.started + job.time_limit_s + self.config.grace_s
+                    # until the worker acknowledges, allow for its start-up (imports)
+                    slot.deadline = slot.started + job.time_limit_s + self.config.grace_s + 120
                     slot.conn.send(job)
                     busy.append(slot)
                 timeout = max(0.0, min(s.deadline for s in busy) - time.monotonic())
@@ -158,6 +160,10 @@ class LocalExecutor(Executor):
                             msg = s.conn.recv()
                         except (EOFError, OSError):
                             msg = None
+                        if msg == "started":
+                            s.started = time.monotonic()
+                            s.deadline = s.started + s.job.time_limit_s + self.config.grace_s
+                            continue
                         if msg is not None:
                             r = Rollout.model_validate_json(msg)
                             busy.remove(s)

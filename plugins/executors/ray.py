@@ -168,6 +168,28 @@ def _worker_record_rel(job: RolloutJob) -> str:
     return rel if not rel.startswith("..") else os.path.join("rollouts", Path(job.record_path).name)
 
 
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _rollout_dir() -> Path:
+    """A fresh folder for one rollout on this node, named by the worker's PID; folders of
+    workers that died (a forced cancel skips the task's cleanup) are removed here."""
+    base = Path(tempfile.gettempdir()) / f"hevo-ray-{os.getuid()}" / "rollouts"
+    base.mkdir(parents=True, exist_ok=True)
+    for p in base.iterdir():
+        pid = p.name.split("-", 1)[0]
+        if pid.isdigit() and int(pid) != os.getpid() and not _pid_alive(int(pid)):
+            shutil.rmtree(p, ignore_errors=True)
+    return Path(tempfile.mkdtemp(dir=base, prefix=f"{os.getpid()}-"))
+
+
 def rollout_task(job: RolloutJob, harness: bytes, digest: str) -> Iterator[dict[str, Any]]:
     """The Ray task of one rollout (a generator: "started", then the result).
 
@@ -182,7 +204,7 @@ def rollout_task(job: RolloutJob, harness: bytes, digest: str) -> Iterator[dict[
     from hevo.core.rollout import run_rollout
 
     root = unpack_tree(harness, digest)
-    tmp = Path(tempfile.mkdtemp(prefix="hevo-rollout-"))
+    tmp = _rollout_dir()
     try:
         wjob = dataclasses.replace(job, harness_dir=str(root), run_dir=str(tmp),
                                    record_path=str(tmp / _worker_record_rel(job)))

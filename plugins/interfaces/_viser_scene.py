@@ -293,7 +293,7 @@ class Stage:
             g = s.add_transform_controls("/target_gizmo", scale=0.1, line_width=2.0,
                                          disable_sliders=True, depth_test=False, opacity=0.8)
 
-            @g.on_update
+            @g.on_update  # type: ignore[untyped-decorator]
             async def _snap_back(event: Any) -> None:
                 # Viewers never move the target: it moves only through the harness's tools. An
                 # async callback runs before viser relays the drag to the other clients, so the

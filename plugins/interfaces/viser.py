@@ -353,9 +353,10 @@ class ViserInterface(Interface):
             description="While someone watches, the real gripper's pose is sent this often "
                         "during execute (0: only after each execute).")
         live_cloud_hz: float = Field(
-            default=1.0, ge=0.0, le=30.0,
-            description="While someone watches, the point cloud is refreshed this often during "
-                        "execute (0: only after each execute).")
+            default=0.0, ge=0.0, le=30.0,
+            description="While someone watches, the point cloud is also refreshed this often "
+                        "during execute (0: only after each execute). Each refresh renders the "
+                        "depth cameras, which slows the simulation.")
         chromium: str = Field(default=_browser.CHROMIUM,
                               description="The Chromium executable (Debian's package).")
         browser_args: tuple[str, ...] = Field(
@@ -518,6 +519,7 @@ class ViserInterface(Interface):
                         self._ack += 1
                         # a scene change asks viser for frames (its render loop is on demand),
                         # then the token, which arrives after it, marks the update as drawn
+                        assert self._stage is not None
                         self._stage.tick(self._ack)
                         token = _ACK_TOKEN.format(self._ack)
                         self._ack_html.content = f'<span style="display:none">{token}</span>'

@@ -137,7 +137,9 @@ def http_rollout() -> Any:
     from hevo.plugins.interfaces.viser import ViserInterface
     from hevo.plugins.simulators.robosuite import RobosuiteSimulator
 
-    iface = ViserInterface(ViserInterface.Config(width=640, height=360, points=20000))
+    iface = ViserInterface(ViserInterface.Config(
+        width=640, height=360, points=20000,
+        control={"cloud_width": 160, "cloud_height": 120}))
     sim = RobosuiteSimulator(RobosuiteSimulator.Config(tasks=("lift",)))
     scene = sim.open(Case(task="lift", seed=0))
     controls = iface.open(scene)
@@ -229,7 +231,9 @@ SERVER = textwrap.dedent('''
                             max_turns=200, time_limit_s=600, seed=0)
 
 
-    iface = ViserInterface(ViserInterface.Config(width=320, height=240, points=10000))
+    iface = ViserInterface(ViserInterface.Config(
+        width=320, height=240, points=10000,
+        control={{"cloud_width": 160, "cloud_height": 120}}))
     sim = RobosuiteSimulator(RobosuiteSimulator.Config(tasks=("lift",)))
     scene = sim.open(Case(task="lift", seed=1))
     controls = iface.open(scene)

@@ -27,15 +27,17 @@ if not Path("/usr/bin/chromium").exists():
     pytest.skip("Debian's chromium is not installed (/usr/bin/chromium); apt-get install -y "
                 "chromium (CI does)", allow_module_level=True)
 
-import cv2  # noqa: E402
-from hevo.core import Case, Pose  # noqa: E402
-from hevo.plugins.interfaces import _browser  # noqa: E402
-from hevo.plugins.interfaces import _geometry as geo  # noqa: E402
-from hevo.plugins.interfaces._viser_scene import CameraPose, presets  # noqa: E402
-from hevo.plugins.interfaces.viser import ViserInterface  # noqa: E402
-from hevo.testing import InterfaceContract  # noqa: E402
+import cv2
+from hevo.core import Case, Pose
+from hevo.plugins.interfaces import _browser
+from hevo.plugins.interfaces import _geometry as geo
+from hevo.plugins.interfaces._viser_scene import CameraPose, presets
+from hevo.plugins.interfaces.viser import ViserInterface
+from hevo.testing import InterfaceContract
 
 W, H = 640, 360
+#: perception renders of a quarter of the default size: the tests' time goes into them
+SMALL = {"cloud_width": 160, "cloud_height": 120}
 
 pytestmark = pytest.mark.slow
 
@@ -51,7 +53,7 @@ def sim() -> Any:
 
 @pytest.fixture(scope="module")
 def iface() -> Any:
-    i = ViserInterface(ViserInterface.Config(width=W, height=H, points=30000))
+    i = ViserInterface(ViserInterface.Config(width=W, height=H, points=30000, control=SMALL))
     yield i
     i.close()
     assert _browser.shared() is None, "the last interface must close the browser"
@@ -70,7 +72,7 @@ def magenta(img: np.ndarray) -> np.ndarray:
 
 
 def window(mask: np.ndarray, uv: np.ndarray, r: int) -> float:
-    u, v = int(round(uv[0])), int(round(uv[1]))
+    u, v = round(float(uv[0])), round(float(uv[1]))
     h, w = mask.shape
     sub = mask[max(0, v - r):min(h, v + r + 1), max(0, u - r):min(w, u + r + 1)]
     return float(sub.mean()) if sub.size else 0.0
@@ -395,7 +397,8 @@ def test_a_campaign_with_the_viser_interface_and_the_scripted_agent(
         name: viser-smoke
         harness: {{repo: {tmp_path / 'harness'}, ref: main, init_from: baseline}}
         simulator: {{type: robosuite, tasks: [lift]}}
-        interface: {{type: viser, width: 640, height: 360, points: 20000}}
+        interface: {{type: viser, width: 640, height: 360, points: 20000,
+                     control: {{cloud_width: 160, cloud_height: 120}}}}
         agent: {{type: scripted}}
         optimizer: {{type: fake_opt}}
         selector: {{type: unconditional}}

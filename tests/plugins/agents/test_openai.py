@@ -1,0 +1,131 @@
+"""Task agent ``openai``: the chat-completions tool loop against a scripted local server.
+
+The scripted model drives the shipped baseline harness in the fake world (pictures included),
+and the server misbehaves on purpose: rate limits and overload (retried with backoff), a
+request it refuses, a stall (the rollout's time limit), malformed tool arguments.
+"""
+
+from __future__ import annotations
+
+import shutil
+from importlib.resources import files
+from pathlib import Path
+from typing import Any
+
+import pytest
+from hevo.core import Case, ExitReason, RolloutJob
+from hevo.plugins.agents.openai import OpenAIAgent
+from hevo.testing import check_plugin
+from hevo.testing.fakes import FakeInterface, FakeSimulator
+from hevo.testing.model_servers import (
+    Call,
+    ChatServer,
+    Fail,
+    LiftPolicy,
+    Stall,
+    Tokens,
+    Turn,
+    loopback_only,
+    run_with,
+)
+
+BASELINE = Path(str(files("hevo.harnesses") / "baseline"))
+FAKE_HARNESS = Path(str(files("hevo.testing") / "fake_harness"))
+WORLD = (FakeSimulator(), FakeInterface())
+
+
+@pytest.fixture(autouse=True)
+def api_key(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("HEVO_TEST_KEY", "sk-local")
+
+
+def agent(server: ChatServer, **over: Any) -> OpenAIAgent:
+    cfg = {"model": "local-vlm", "base_url": server.base_url, "api_key_env": "HEVO_TEST_KEY",
+           "backoff_s": 0.01, "backoff_max_s": 0.05, **over}
+    return OpenAIAgent(OpenAIAgent.Config(**cfg))
+
+
+def job(tmp_path: Path, harness: Path = FAKE_HARNESS, time_limit_s: float = 60) -> RolloutJob:
+    hdir = tmp_path / "harness"
+    if not hdir.exists():
+        shutil.copytree(harness, hdir, ignore=shutil.ignore_patterns("__pycache__"))
+    return RolloutJob(case=Case(task="lift", seed=0), harness_commit="0" * 40,
+                      harness_dir=str(hdir), run_dir=str(tmp_path),
+                      record_path=str(tmp_path / "rollouts" / "lift__0.json"),
+                      components={"simulator": {"type": "fake"}, "interface": {"type": "fake"},
+                                  "agent": {"type": "openai"}},
+                      time_limit_s=time_limit_s, max_turns=60, seed=0, max_frames=4)
+
+
+def test_conforms() -> None:
+    check_plugin(OpenAIAgent, {"model": "gpt-6-astra"})
+
+
+def test_lifts_with_the_baseline_harness_and_sees_pictures(tmp_path: Path) -> None:
+    policy = LiftPolicy()
+    with loopback_only(), ChatServer(policy) as srv:
+        r = run_with(job(tmp_path, BASELINE), *WORLD, agent(srv, keep_images=1))
+    assert not srv.problems
+    assert r.error is None and r.exit_reason == ExitReason.done and r.success
+    assert [e.name for e in r.timeline if e.kind == "tool_call"] == [c.name for c in policy.calls]
+    assert r.turns == len(srv.requests)
+    assert r.usage.input_tokens > 0 and r.usage.cached_input_tokens > 0
+    # the screenshot arrives as an image part after the tool result, then ages out (keep 1)
+    assert srv.requests[1].images == 1 and srv.requests[1].outputs[0].images == 1
+    assert all(ex.images <= 1 for ex in srv.requests)
+    body = srv.requests[0].body
+    assert body["model"] == "local-vlm"
+    assert body["messages"][0]["role"] == "system" and "target gripper" in \
+        body["messages"][0]["content"]
+    assert {t["function"]["name"] for t in body["tools"]} >= {"screenshot", "execute"}
+    assert srv.requests[0].headers["authorization"] == "Bearer sk-local"
+
+
+def test_rate_limits_and_overload_are_retried(tmp_path: Path) -> None:
+    script = [Fail(429, "slow down", retry_after=0), Fail(503), Fail(500),
+              Turn(text="locating", calls=[Call("locate", {"name": "block"})],
+                   tokens=Tokens(input=1000, cached=800, output=20)),
+              Turn(calls=[Call("end")], tokens=Tokens(input=1100, cached=1000, output=5))]
+    with loopback_only(), ChatServer(script) as srv:
+        r = run_with(job(tmp_path), *WORLD, agent(srv))
+    assert r.exit_reason == ExitReason.done, r.error
+    retries = [e.text for e in r.timeline if e.kind == "error"]
+    assert len(retries) == 3 and "HTTP 429: slow down; retry 1/6" in retries[0]
+    assert r.usage.input_tokens == 2100 and r.usage.cached_input_tokens == 1800
+    assert r.usage.output_tokens == 25
+
+
+def test_a_refused_request_crashes_the_rollout(tmp_path: Path) -> None:
+    with loopback_only(), ChatServer([Fail(400, "model not found")]) as srv:
+        r = run_with(job(tmp_path), *WORLD, agent(srv))
+    assert r.exit_reason == ExitReason.agent_crash
+    assert "HTTP 400: model not found" in (r.error or "")
+    assert len(srv.requests) == 1
+
+
+def test_retries_run_out(tmp_path: Path) -> None:
+    with loopback_only(), ChatServer(lambda ex: Fail(502)) as srv:
+        r = run_with(job(tmp_path), *WORLD, agent(srv, max_retries=2))
+    assert r.exit_reason == ExitReason.agent_crash and len(srv.requests) == 3
+
+
+def test_a_stalled_server_ends_at_the_time_limit(tmp_path: Path) -> None:
+    script = [Turn(calls=[Call("locate", {"name": "block"})]), Stall()]
+    with loopback_only(), ChatServer(script) as srv:
+        r = run_with(job(tmp_path, time_limit_s=2), *WORLD, agent(srv))
+    assert r.exit_reason == ExitReason.time_limit
+    assert 2 <= r.wall_s < 6
+    assert [e.name for e in r.timeline if e.kind == "tool_call"] == ["locate"]
+
+
+def test_bad_arguments_and_plain_answers(tmp_path: Path) -> None:
+    script = [Turn(calls=[Call("locate", "{not json")]),
+              Turn(text="I think I am done."),
+              Turn(calls=[Call("end")])]
+    with loopback_only(), ChatServer(script) as srv:
+        r = run_with(job(tmp_path), *WORLD, agent(srv, nudges=1))
+    assert r.exit_reason == ExitReason.done
+    assert any("not a JSON object" in e.text for e in r.timeline if e.kind == "error")
+    tool_msg = srv.requests[1].body["messages"][-1]
+    assert tool_msg["role"] == "tool" and "not valid JSON" in tool_msg["content"]
+    assert srv.requests[2].body["messages"][-1]["role"] == "user"  # the nudge
