@@ -99,8 +99,11 @@ class Scene(abc.ABC):
         """Names of the cameras :meth:`render` accepts."""
 
     @abc.abstractmethod
-    def render(self, camera: str, width: int, height: int, depth: bool = True) -> Frame:
-        """Render one camera. Called by the interface for screenshots and point clouds."""
+    def render(self, camera: str, width: int, height: int, depth: bool = True,
+               segmentation: bool | None = None) -> Frame:
+        """Render one camera. Called by the interface for screenshots and point clouds.
+
+        Depth is metric, along the optical axis. ``segmentation=None`` means "with depth"."""
 
     @abc.abstractmethod
     def eef_pose(self) -> Pose:
@@ -115,8 +118,9 @@ class Scene(abc.ABC):
         """Advance one control step.
 
         Args:
-            dpos: desired translation of the gripper this step, metres, world frame.
-            drot: desired rotation this step, axis-angle radians, world frame.
+            dpos: how far to move the controller's goal this step, metres, world frame (the
+                arm follows the goal; :meth:`Controls.execute` closes the loop).
+            drot: the same for orientation, axis-angle radians, world frame.
             gripper: -1.0 open .. 1.0 close.
         """
 
@@ -263,7 +267,8 @@ class Controls(abc.ABC):
         """(N, 3) points of one object from depth and segmentation, as a perception module sees it."""
 
     def frames(self) -> list[tuple[str, bytes]]:
-        """Frames the interface kept for evidence (name, PNG bytes); the runner stores them."""
+        """Frames the interface kept for evidence (name, encoded image bytes); the runner
+        stores them."""
         return []
 
     def close(self) -> None:  # noqa: B027 - optional hook

@@ -70,7 +70,8 @@ class FakeScene(Scene):
     def cameras(self) -> list[str]:
         return ["top"]
 
-    def render(self, camera: str, width: int, height: int, depth: bool = True) -> Frame:
+    def render(self, camera: str, width: int, height: int, depth: bool = True,
+               segmentation: bool | None = None) -> Frame:
         img = np.full((height, width, 3), 200, np.uint8)
         K = np.array([[width, 0, width / 2], [0, width, height / 2], [0, 0, 1.0]])
         ext = np.eye(4)

@@ -168,8 +168,8 @@ class ViserControls(Controls):
         self._shots += 1
         ext = "png" if cfg.image_format == "png" else "jpg"
         if cfg.keep_frames > 0:
-            safe = view if view in self._presets or not view.startswith("free:") else "free"
-            self._frames.append((f"{self._shots:04d}_{safe}.{ext}", data))
+            name = "free" if view.startswith("free:") else view
+            self._frames.append((f"{self._shots:04d}_{name}.{ext}", data))
         return Image(data=data, format=cfg.image_format, label=view)
 
     def frames(self) -> list[tuple[str, bytes]]:
@@ -388,7 +388,10 @@ class ViserInterface(Interface):
         self._agent_id: int | None = None
         self._ack_html: Any = None
         self._ack = 0
-        self._lock = threading.RLock()  # the page and server; the rollout and prewarm threads
+        # the rollout and prewarm threads share these: the page (held while a picture is taken)
+        # and the server (held only to start it, so open() never waits for the browser)
+        self._lock = threading.RLock()
+        self._server_lock = threading.Lock()
         self._active: ViserControls | None = None
         self._viewers: set[int] = set()
         self._tokens: dict[int, Any] = {}
@@ -410,8 +413,12 @@ class ViserInterface(Interface):
             pass  # the rollout thread tries again and reports what fails
 
     def _ensure_server(self) -> Any:
-        if self._server is not None:
+        with self._server_lock:
+            if self._server is None:
+                self._server = self._start_server()
             return self._server
+
+    def _start_server(self) -> Any:
         import viser
 
         cfg = self.config
@@ -425,7 +432,6 @@ class ViserInterface(Interface):
         self._stage = vs.Stage(server, point_size=cfg.point_size, grid_cell_m=cfg.grid_cell_m,
                                labels=cfg.labels, gizmo=cfg.gizmo,
                                target_opacity=cfg.target_opacity)
-        self._server = server
         return server
 
     def _client_connected(self, client: Any) -> None:
@@ -574,8 +580,9 @@ class ViserInterface(Interface):
                 f"viser interface wants depth cameras {', '.join(missing)} for its point cloud "
                 f"that scene {scene.info.name!r} does not render; its cameras: {', '.join(cams)}"
                 ". Fix interface.control.cloud_views in the spec")
-        with self._lock:
-            self._ensure_server()
+        if self._closed:
+            raise HevoError("the viser interface is closed")
+        self._ensure_server()
         if self._active is not None:
             self._active.close()
         controls = ViserControls(self, scene)

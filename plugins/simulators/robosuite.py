@@ -44,6 +44,14 @@ class _Task:
     workspace: Bounds
 
 
+def quiet_robosuite() -> None:
+    """robosuite logs every controller load at INFO on the console; a campaign's output is
+    the progress bars. Warnings and errors still show."""
+    import logging
+
+    logging.getLogger("robosuite_logs").setLevel(logging.WARNING)
+
+
 def _can_bodies(env: Any) -> dict[str, list[str]]:
     i = env.object_id
     return {
@@ -430,6 +438,7 @@ class RobosuiteSimulator(Simulator):
         import robosuite
         from robosuite.controllers import load_composite_controller_config
 
+        quiet_robosuite()
         c = self.config
         controller = load_composite_controller_config(controller=None, robot=c.robot)
         env = robosuite.make(
