@@ -10,9 +10,9 @@ tool calls (a fixed rollout cost; 0 leaves the per-rollout overhead alone). ``--
 the real robosuite simulator, camera interface and scripted agent on the baseline harness (tasks
 lift and stack).
 
-Each executor runs a campaign of one round with early stopping and the cache off, so it makes
-two evaluations of the same N cases: the baseline's (workers start cold) and the challenger's
-(workers warm, as in every later round of a campaign). Their wall times are read from the
+Each executor runs a campaign of 0 rounds with the cache off, which makes two evaluations of N
+cases each: the baseline on the training cases (workers start cold) and then on N held-out cases
+(workers warm, as in every later evaluation of a campaign). Their wall times are read from the
 journal (evaluation_started to evaluation_finished). Ray runs on a one-node cluster that this
 benchmark starts with ``ray start --head`` (``--num-cpus`` = workers) and stops at the end; the
 executor connects to it by address, so the cluster's start is paid once, outside the numbers,
@@ -101,8 +101,8 @@ optimizer: {{type: fake_opt}}
 selector: {{type: champion_challenger}}
 executor: {json.dumps(executor)}
 train: {{tasks: {parts['tasks']}, seeds: {{count: {n // 2}}}}}
-rounds: 1
-early_stop: false
+heldout: {{tasks: {parts['tasks']}, seeds: {{start: 1000, count: {n // 2}}}}}
+rounds: 0
 rollout: {parts['rollout']}
 cache: {{enabled: false}}
 results_dir: {results}

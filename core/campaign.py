@@ -151,6 +151,8 @@ class Campaign:
         sec = self.spec.section("agent")
         sec.pop("type")
         self.agent_probe: TaskAgent = agent_cls(agent_cls.Config(**sec))  # type: ignore[assignment]
+        for plugin in (self.agent_probe, self.optimizer, self.selector, self.executor):
+            plugin.preflight()
 
     # ------------------------------------------------------------------ evaluation
     def _worktree(self, sha: str) -> Path:

@@ -37,6 +37,18 @@ def _parser() -> argparse.ArgumentParser:
     i.add_argument("--from", dest="template", default="baseline",
                    help="shipped harness name or a harness folder (default: baseline)")
 
+    e = sub.add_parser("eval", help="run harness commits on a case set with task agents; "
+                       "report the grid (harness x agent)")
+    e.add_argument("spec", type=Path)
+    e.add_argument("--harness", "-H", action="append", default=None, metavar="REF",
+                   help="branch, tag, commit, or baseline / champion / rN (repeat)")
+    e.add_argument("--label", action="append", default=None, metavar="NAME",
+                   help="row label per --harness")
+    e.add_argument("--agent", "-a", action="append", default=None, metavar="LABEL[=YAML]",
+                   help="LABEL='{model: gpt-6-astra}' or LABEL='{type: openai, ...}' (repeat)")
+    e.add_argument("--cases", default="heldout", help="train, heldout or TASK:SEED,...")
+    e.add_argument("--out", type=Path, default=None, help="default RESULTS_DIR/eval")
+
     rep = sub.add_parser("report", help="tables and plots of one or more run directories")
     rep.add_argument("run_dirs", type=Path, nargs="+")
     rep.add_argument("--out", type=Path, default=None,
@@ -152,7 +164,29 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_eval(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from .evaluate import evaluate_grid
+
+    console = Console(highlight=False)
+
+    class _Progress:
+        def message(self, text: str) -> None:
+            console.print(text, markup=False, soft_wrap=True)
+
+        def rollout_finished(self, label: str, r: Any) -> None:
+            console.print(f"  {label} {r.case.key}: {'success' if r.success else 'failure'} "
+                          f"({r.exit_reason.value}, {r.wall_s:.0f} s)", markup=False)
+
+    grid = evaluate_grid(args.spec, args.harness, args.agent, cases=args.cases,
+                         out_dir=args.out, reporter=_Progress(), labels=args.label)
+    console.print(grid.markdown(), markup=False, soft_wrap=True)
+    return 3 if grid.stopped else 0
+
+
 _COMMANDS: dict[str, Any] = {
+    "eval": cmd_eval,
     "run": cmd_run,
     "validate": cmd_validate,
     "status": cmd_status,

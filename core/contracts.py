@@ -51,6 +51,11 @@ class Plugin(abc.ABC):  # noqa: B024 - each kind's base declares the abstract me
     def __init__(self, config: PluginConfig | None = None) -> None:
         self.config = config if config is not None else self.Config()
 
+    def preflight(self) -> None:  # noqa: B027 - optional hook
+        """Check what the plugin needs outside Python (a binary, an API key, a cluster) and raise
+        a :class:`~hevo.core.HevoError` saying how to fix it. Called by ``hevo run`` before any
+        rollout runs."""
+
 
 # --------------------------------------------------------------------------- world
 

@@ -29,8 +29,9 @@ def to_mcp_result(res: ToolResult) -> Any:
     for im in res.images:
         content.append(types.ImageContent(data=base64.b64encode(im.data).decode(),
                                           mime_type=MIME.get(im.format, "image/png")))
-    return types.CallToolResult(content=content, structured_content=res.data or None,
-                                is_error=res.is_error)
+    # no structured_content: both CLIs then show the model only the JSON of the data and the
+    # harness's feedback text never reaches it; the data stays on the rollout's timeline
+    return types.CallToolResult(content=content, is_error=res.is_error)
 
 
 def mcp_tools(session: AgentSession) -> list[Any]:
@@ -80,7 +81,10 @@ class ToolBridge:
         import uvicorn
 
         app = self._mcp_server(inline=False).streamable_http_app(host=host)
-        sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        # IPPROTO_TCP, not 0: asyncio sets TCP_NODELAY only on sockets whose proto says TCP,
+        # and accepted connections inherit it; without it every call waits ~40 ms (Nagle
+        # against the client's delayed ACK)
+        sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM, socket.IPPROTO_TCP)
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         sock.bind((host, 0))
         port = sock.getsockname()[1]

@@ -100,7 +100,7 @@ class ModelPrice(_Strict):
     output_per_mtok: float = Field(ge=0, description="Output tokens (reasoning included).")
 
     def cost(self, usage: Any) -> float:
-        cached = usage.cached_input_tokens
+        cached = int(usage.cached_input_tokens)
         cached_price = (self.cached_input_per_mtok if self.cached_input_per_mtok is not None
                         else self.input_per_mtok)
         return ((usage.input_tokens - cached) * self.input_per_mtok + cached * cached_price
@@ -146,11 +146,11 @@ class CampaignSpec(_Strict):
 
     def cost(self, usage: Any, section: str) -> float:
         """Cost of ``usage`` by the model of plugin ``section`` (0 when it has no price)."""
-        if usage.cost_usd:
-            return float(usage.cost_usd)
         model = (getattr(self, section).model_extra or {}).get("model")
         price = self.prices.get(str(model)) if model is not None else None
-        return price.cost(usage) if price else 0.0
+        if price is not None:  # the user's table wins over an agent's own estimate
+            return float(price.cost(usage))
+        return float(usage.cost_usd)
 
     @field_validator("name")
     @classmethod

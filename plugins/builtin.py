@@ -41,13 +41,18 @@ def hevo_register_interfaces() -> list[type[Any]]:
 
 @hookimpl
 def hevo_register_agents() -> list[type[Any]]:
+    from .agents.claude import ClaudeAgent
+    from .agents.codex import CodexAgent
+    from .agents.openai import OpenAIAgent
     from .agents.scripted import ScriptedAgent
 
-    return [ScriptedAgent]
+    return [ScriptedAgent, CodexAgent, ClaudeAgent, OpenAIAgent]
 
 
 @hookimpl
 def hevo_register_optimizers() -> list[type[Any]]:
+    from .optimizers.claude import ClaudeOptimizer
+    from .optimizers.codex import CodexOptimizer
     from .optimizers.mutate import MutateOptimizer
 
-    return [MutateOptimizer]
+    return [MutateOptimizer, CodexOptimizer, ClaudeOptimizer]

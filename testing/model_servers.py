@@ -920,14 +920,15 @@ class LiftPolicy:
             return Call("set_target", {"x": round(x, 4), "y": round(y, 4), "z": round(z, 4)})
 
     def __call__(self, ex: Exchange) -> Turn:
+        if self.calls and self.calls[-1].name == "end_episode":  # the episode is over
+            summary = dict(self.calls[-1].arguments).get("summary", "")  # type: ignore[arg-type]
+            return Turn(text=f"Episode over: {summary}." if self.text else "done")
         if self.stop_after is not None and len(self.calls) >= self.stop_after:
             call: Call | None = Call("end_episode", {"summary": "giving up"})
         else:
             call = self.next_call(ex)
         if call is None:
             return Turn(text="done")
-        if self.calls and self.calls[-1].name == "end_episode":
-            return Turn(text=f"I lifted the {self.object}." if self.text else "")
         self.calls.append(call)
         return Turn(text=f"Next: {call.name}." if self.text else "", calls=[call])
 

@@ -290,9 +290,7 @@ def run_task_cli(session: AgentSession, argv: Callable[[str], list[str]], *, env
                 done_at = done_at or time.monotonic()
                 if time.monotonic() - done_at >= done_grace_s:
                     break
-            if not bridge.pump(timeout=max(0.0, min(0.05, left))):
-                for ev in cli.read_events(timeout=0.0):
-                    on_event(ev)
+            bridge.pump(timeout=max(0.0, min(0.05, left)))
     finally:
         if cli is not None:
             cli.kill()

@@ -55,9 +55,10 @@ class ClaudeSettings(PluginConfig):
     binary: str | None = Field(None, description=(
         "The claude executable (default: `claude` on PATH; install with "
         "`npm install -g @anthropic-ai/claude-code@2.1.346`)."))
-    bare: bool = Field(True, description=(
-        "`--bare`: no hooks, plugins, CLAUDE.md discovery, auto-memory or background prefetches; "
-        "authentication strictly from the API key."))
+    bare: bool = Field(False, description=(
+        "`--bare`: no hooks, plugins, CLAUDE.md discovery, auto-memory or background prefetches, "
+        "and Claude Code's minimal system prompt. Off by default: the agent runs unmodified, "
+        "isolated by its private config folder instead."))
     env: dict[str, str] = Field(default_factory=dict, description=(
         "Extra environment variables for Claude Code (e.g. CLAUDE_CODE_MAX_OUTPUT_TOKENS)."))
     extra_args: list[str] = Field(default_factory=list,

@@ -215,7 +215,7 @@ class ScriptedAgent(TaskAgent):
 
     class Config(PluginConfig):
         perception_noise_m: float = Field(
-            0.012, ge=0.0, le=0.1,
+            0.015, ge=0.0, le=0.1,
             description="Standard deviation (metres) of the error in the agent's reading of a "
                         "located position along x and y (z gets half), when the gripper is at "
                         "least noise_ref_distance_m from the object. 0 turns it off.")
@@ -228,7 +228,7 @@ class ScriptedAgent(TaskAgent):
             description="Distance (metres) from the object beyond which the full perception "
                         "error applies.")
         slip_prob: float = Field(
-            0.04, ge=0.0, le=1.0,
+            0.06, ge=0.0, le=1.0,
             description="Probability that a move_target call is misjudged (a slip). 0 turns "
                         "slips off.")
         slip_size_m: float = Field(

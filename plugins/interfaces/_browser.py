@@ -94,6 +94,32 @@ _WAIT_TEXT = """async ([pattern, frames, timeoutMs]) => {
 }"""
 
 
+# The same wait, then the picture straight from the WebGL drawing buffer (viser keeps it:
+# preserveDrawingBuffer) of the frame just drawn, over white as the page shows it: no compositor
+# round trip, and the pixels are those of the acknowledged frame.
+_WAIT_AND_CAPTURE = """async ([pattern, frames, timeoutMs, mime, quality]) => {
+  const wait = """ + _WAIT_TEXT + """;
+  const got = await wait([pattern, frames, timeoutMs]);
+  if (got === null) return null;
+  const t0 = performance.now();
+  const gl = Array.from(document.querySelectorAll('canvas')).find((c) => c.dataset.engine)
+    || Array.from(document.querySelectorAll('canvas')).sort((a, b) => b.width - a.width)[0];
+  const out = document.createElement('canvas');
+  out.width = gl.width;
+  out.height = gl.height;
+  const ctx = out.getContext('2d');
+  ctx.fillStyle = '#ffffff';
+  ctx.fillRect(0, 0, out.width, out.height);
+  ctx.drawImage(gl, 0, 0);
+  const url = out.toDataURL(mime, quality);
+  got.data = url.slice(url.indexOf(',') + 1);
+  got.width = out.width;
+  got.height = out.height;
+  got.capture_ms = performance.now() - t0;
+  return got;
+}"""
+
+
 class BrowserError(RuntimeError):
     """The browser cannot be started or used (missing executable, launch failure)."""
 
@@ -195,6 +221,25 @@ class AgentPage:
             self.crashed = True  # a page that stopped applying messages is as good as dead
             raise BrowserCrashed(f"the page did not show {pattern!r} within {timeout:.0f} s")
         return dict(res)
+
+    def wait_and_capture(self, pattern: str, frames: int, timeout: float, fmt: str = "png",
+                         quality: int = 85) -> tuple[bytes, dict[str, Any]]:
+        """:meth:`wait_for_text`, then the canvas's pixels of the frame drawn last, encoded in
+        the page (one round trip)."""
+        import base64
+
+        mime = "image/jpeg" if fmt in ("jpeg", "jpg") else "image/png"
+        res = self._call(self._page.evaluate(
+            _WAIT_AND_CAPTURE, [pattern, frames, timeout * 1000, mime, quality / 100.0]),
+            timeout + 20)
+        if res is None:
+            self.crashed = True
+            raise BrowserCrashed(f"the page did not show {pattern!r} within {timeout:.0f} s")
+        data = base64.b64decode(res.pop("data"))
+        if (res["width"], res["height"]) != (self.width, self.height):
+            raise BrowserCrashed(f"the canvas is {res['width']}x{res['height']}, not "
+                                 f"{self.width}x{self.height} (a resize did not land)")
+        return data, dict(res)
 
     def screenshot(self, fmt: str = "png", quality: int = 85) -> bytes:
         """The viewport as PNG or JPEG, straight from the compositor (CDP

@@ -334,19 +334,31 @@ class Stage:
             self.gizmo.wxyz = pose.quat
         x, y, z = pose.pos
         if self._target is None or self._target.pos != pose.pos:
+            # updated in place (a re-added node would be drawn a frame late, at its old pose)
             s = self.server.scene
-            top, bottom = (x, y, z), (x, y, self.floor)
             c = 0.015
-            segs = np.array([[top, bottom],
-                             [(x - c, y, self.floor), (x + c, y, self.floor)],
-                             [(x, y - c, self.floor), (x, y + c, self.floor)]], dtype=np.float32)
-            if z > self.floor + 1e-3:
-                s.add_line_segments("/target_drop", segs, TARGET_RGB, thickness=1.5,
-                                    thickness_units="screen")
+            segs = np.array([[(0.0, 0.0, max(z - self.floor, 1e-3)), (0.0, 0.0, 0.0)],
+                             [(-c, 0.0, 0.0), (c, 0.0, 0.0)],
+                             [(0.0, -c, 0.0), (0.0, c, 0.0)]], dtype=np.float32)
+            foot = (x, y, self.floor)
+            drop = self._handles.get("/target_drop")
+            if drop is None:
+                drop = self._handles["/target_drop"] = s.add_line_segments(
+                    "/target_drop", segs, TARGET_RGB, thickness=1.5, thickness_units="screen",
+                    position=foot)
+            else:
+                drop.points = segs
+                drop.position = foot
             if self.labels:  # where the drop line meets the floor, clear of the hand
-                s.add_label("/target_label", f"target {_fmt(pose.pos)}",
-                            position=(x, y, self.floor), font_screen_scale=0.85,
-                            anchor="top-center")
+                text = f"target {_fmt(pose.pos)}"
+                label = self._handles.get("/target_label")
+                if label is None:
+                    self._handles["/target_label"] = s.add_label(
+                        "/target_label", text, position=foot, font_screen_scale=0.85,
+                        anchor="top-center")
+                else:
+                    label.text = text
+                    label.position = foot
         self._target = pose
 
     def tick(self, n: int) -> None:

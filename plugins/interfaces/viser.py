@@ -317,15 +317,17 @@ class ViserInterface(Interface):
         keep_frames: int = Field(
             default=8, ge=0, le=1000,
             description="Most recent screenshots kept as evidence for frames(); 0 keeps none.")
-        capture: Literal["page", "get_render"] = Field(
-            default="page",
-            description="page: a Playwright screenshot after the page acknowledges the update "
-                        "(fast); get_render: viser renders the canvas on request (slower, no "
-                        "DOM involved).")
+        capture: Literal["canvas", "page", "get_render"] = Field(
+            default="canvas",
+            description="canvas: once the page acknowledges the update, the pixels of the frame "
+                        "it drew are read from the WebGL canvas in the page (fastest); page: a "
+                        "compositor screenshot of the viewport after the acknowledgement; "
+                        "get_render: viser renders the canvas on request (slowest).")
         ack_frames: int = Field(
             default=2, ge=1, le=10,
-            description="Animation frames waited after the page shows the update's token "
-                        "before the picture is taken.")
+            description="Animation frames waited after the page has committed the update (its "
+                        "token is in the DOM) before the picture is taken; the first of them "
+                        "draws the update, the second is a margin.")
         ack_timeout_s: float = Field(
             default=30.0, gt=0.0, le=300.0,
             description="A page that does not acknowledge within this is treated as crashed.")
@@ -521,6 +523,18 @@ class ViserInterface(Interface):
                     _point(client, cam)
                     if cfg.capture == "get_render":
                         data, ack = self._get_render(client, width, height)
+                    elif cfg.capture == "canvas":
+                        self._ack += 1
+                        assert self._stage is not None
+                        self._stage.tick(self._ack)
+                        token = _ACK_TOKEN.format(self._ack)
+                        self._ack_html.content = f'<span style="display:none">{token}</span>'
+                        t_ack = time.monotonic()
+                        data, got = page.wait_and_capture(token.replace(".", r"\."),
+                                                          cfg.ack_frames, cfg.ack_timeout_s,
+                                                          cfg.image_format, cfg.jpeg_quality)
+                        ack = {"ack_ms": (time.monotonic() - t_ack) * 1000,
+                               "seen_ms": got["seen_ms"], "capture_ms": got["capture_ms"]}
                     else:
                         self._ack += 1
                         # a scene change asks viser for frames (its render loop is on demand),

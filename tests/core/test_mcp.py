@@ -8,7 +8,9 @@ from __future__ import annotations
 import asyncio
 import base64
 import concurrent.futures
+import importlib.util
 import os
+import statistics
 import sys
 import textwrap
 import threading
@@ -20,14 +22,13 @@ import pytest
 
 pytest.importorskip("mcp")
 pytest.importorskip("uvicorn")
-pytest.importorskip("robosuite")
-pytest.importorskip("viser")
-pytest.importorskip("playwright")
-if not Path("/usr/bin/chromium").exists():
-    pytest.skip("Debian's chromium is not installed (/usr/bin/chromium); apt-get install -y "
-                "chromium (CI does)", allow_module_level=True)
 
-pytestmark = pytest.mark.slow
+_MISSING = [m for m in ("robosuite", "viser", "playwright") if importlib.util.find_spec(m) is None]
+#: the tests on a real world: robosuite, the viser interface and Debian's Chromium
+world = pytest.mark.skipif(
+    bool(_MISSING) or not Path("/usr/bin/chromium").exists(),
+    reason=f"needs {', '.join(_MISSING) or 'Debian chromium (/usr/bin/chromium)'}; CI installs "
+           "them (apt-get install -y chromium)")
 
 BASELINE = Path(__file__).resolve().parents[2] / "harnesses" / "baseline"
 SHOT = (320, 240)  # the screenshot size the tests ask of the harness
@@ -130,6 +131,35 @@ def text(res: Any) -> str:
 # --------------------------------------------------------------------------- streamable HTTP
 
 
+def test_http_calls_do_not_stall_on_nagle() -> None:
+    """The bridge's listening socket must say TCP, or asyncio leaves Nagle on and each call
+    waits ~40 ms for the client's delayed ACK."""
+    from hevo.core import AgentSession, Toolbox
+    from hevo.core.mcp import ToolBridge
+
+    box = Toolbox()
+
+    @box.tool
+    def ping() -> str:
+        """Answers pong."""
+        return "pong"
+
+    session = AgentSession(toolbox=box, system_prompt="", instruction="", guide={},
+                           max_turns=1000, time_limit_s=60, seed=0)
+    bridge = ToolBridge(session)
+    client = Client(bridge.serve_http(), pump=bridge.pump)
+    try:
+        times = []
+        for _ in range(15):
+            t = time.perf_counter()
+            assert client.call("ping").content[0].text == "pong"
+            times.append(time.perf_counter() - t)
+        assert statistics.median(times) < 0.03, f"median {statistics.median(times) * 1e3:.0f} ms"
+    finally:
+        client.close()
+        bridge.stop()
+
+
 @pytest.fixture(scope="module")
 def http_rollout() -> Any:
     from hevo.core import Case
@@ -155,6 +185,8 @@ def http_rollout() -> Any:
     sim.close()
 
 
+@pytest.mark.slow
+@world
 def test_lists_the_harness_tools_with_schemas_from_signatures(http_rollout: Any) -> None:
     session, _, client, _ = http_rollout
     tools = {t.name: t for t in client.list_tools().tools}
@@ -166,6 +198,8 @@ def test_lists_the_harness_tools_with_schemas_from_signatures(http_rollout: Any)
     assert tools["locate"].input_schema["required"] == ["object"]
 
 
+@pytest.mark.slow
+@world
 def test_calls_run_on_the_real_simulator_and_return_images(http_rollout: Any) -> None:
     session, bridge, client, scene = http_rollout
     res = client.call("screenshot")
@@ -191,6 +225,8 @@ def test_calls_run_on_the_real_simulator_and_return_images(http_rollout: Any) ->
     assert bridge.calls_served >= 5
 
 
+@pytest.mark.slow
+@world
 def test_tool_errors_are_mcp_errors_and_the_rollout_goes_on(http_rollout: Any) -> None:
     session, _, client, _ = http_rollout
     n = session.tool_calls
@@ -254,6 +290,8 @@ SERVER = textwrap.dedent('''
 ''')
 
 
+@pytest.mark.slow
+@world
 def test_stdio_server_in_a_child_process(tmp_path: Path) -> None:
     from mcp import StdioServerParameters
 

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import yaml
 from hevo.core.harness import load_manifest
@@ -187,8 +188,10 @@ def test_move_target_is_clipped_per_call() -> None:
 def test_set_target_moves_toward_the_point() -> None:
     box, c = toolbox()
     x, y, z = c.target().pos
-    res = box.get("set_target").call({"x": x, "y": y, "z": z - 0.5})
-    assert res.data["remaining_m"] == pytest.approx(0.5 - PARAMS.max_translation_m, abs=1e-3)
+    far = min(3 * PARAMS.max_translation_m, 0.4 - y)  # inside the toy's workspace
+    res = box.get("set_target").call({"x": x, "y": y + far, "z": z})
+    expected = max(0.0, far - PARAMS.max_translation_m)
+    assert res.data["remaining_m"] == pytest.approx(expected, abs=1e-3)
 
 
 def test_rotate_target_is_clipped() -> None:
@@ -238,7 +241,8 @@ def test_locate_estimates_the_object() -> None:
     center = res.data["center"]
     true = c.boxes["cube"].center
     assert all(abs(a - b) < 0.02 for a, b in zip(center, true, strict=True))
-    assert res.data["extent"][2] == pytest.approx(0.04, abs=0.005)
+    assert 0.6 * 0.04 < res.data["extent"][2] < 0.045  # trimming stray points shrinks it
+    assert res.data["bottom_z"] < true[2] < res.data["top_z"]
     bad = box.get("locate").call({"object": "sphere"})
     assert bad.is_error and "cube" in bad.text
 
@@ -257,19 +261,33 @@ def test_pick_with_the_tools_in_the_toy_world() -> None:
     cube = c.boxes["cube"].center.copy()
 
     def go(x: float, y: float, z: float) -> Any:
+        """Stage and execute (x, y, z) in segments execute accepts."""
+        goal = np.array([x, y, z])
+        res = None
         for _ in range(100):
-            r = box.get("set_target").call({"x": x, "y": y, "z": z})
-            if r.data["remaining_m"] < 1e-6:
+            here = np.array(c.robot_pose().pos)
+            gap = goal - here
+            dist = float(np.linalg.norm(gap))
+            step = here + gap * min(1.0, 0.9 * PARAMS.max_segment_m / max(dist, 1e-9))
+            for _ in range(100):
+                r = box.get("set_target").call(dict(zip("xyz", map(float, step), strict=True)))
+                if r.data["remaining_m"] < 1e-6:
+                    break
+            res = box.get("execute").call({})
+            if dist <= 0.9 * PARAMS.max_segment_m or res.is_error:
                 break
-        return box.get("execute").call({})
+        return res
 
     box.get("gripper").call({"action": "open"})
     assert not go(cube[0], cube[1], cube[2] + 0.1).is_error
     go(cube[0], cube[1], cube[2])
     g = box.get("gripper").call({"action": "close"})
-    lift = go(cube[0], cube[1], cube[2] + 0.1)
     if PARAMS.gripper_settle_steps > 0:
         assert g.data["holding"] == "cube"
+    else:  # the gripper acts during the next execute, as its result says
+        assert "next execute" in g.text
+        box.get("execute").call({})
+    lift = go(cube[0], cube[1], cube[2] + 0.1)
     assert lift.data["holding"] == "cube" and c.lifted("cube")
     assert "holding: cube" in box.get("get_state").call({}).text
     end = box.get("end_episode").call({"summary": "lifted"})

@@ -9,7 +9,6 @@ limit), one that fails transiently and one that fails for good.
 
 from __future__ import annotations
 
-import os
 import shutil
 from importlib.resources import files
 from pathlib import Path
@@ -133,9 +132,8 @@ def test_events_map_to_a_timeline_without_double_tool_calls() -> None:
 @pytest.mark.slow
 def test_lifts_the_cube_on_robosuite_over_mcp(tmp_path: Path, robosuite_world: Any) -> None:
     policy = LiftPolicy()
-    with loopback_only() as isolated, ResponsesServer(policy) as srv:
+    with loopback_only(), ResponsesServer(policy) as srv:
         r = run_with(job(tmp_path, BASELINE, "lift"), *robosuite_world, agent(srv))
-    assert isolated or os.geteuid() != 0
     assert not srv.problems
     assert r.error is None, r.error
     assert r.exit_reason == ExitReason.done

@@ -129,3 +129,19 @@ def test_bad_arguments_and_plain_answers(tmp_path: Path) -> None:
     tool_msg = srv.requests[1].body["messages"][-1]
     assert tool_msg["role"] == "tool" and "not valid JSON" in tool_msg["content"]
     assert srv.requests[2].body["messages"][-1]["role"] == "user"  # the nudge
+
+
+def test_loopback_only_leaves_nothing_but_loopback() -> None:
+    import os
+    import socket
+
+    before = os.stat("/proc/thread-self/ns/net").st_ino
+    with loopback_only() as isolated, ChatServer([Turn(text="hi")]) as srv:
+        if not isolated:
+            pytest.skip("network namespaces are not available here (needs root on Linux)")
+        assert os.stat("/proc/thread-self/ns/net").st_ino != before
+        with socket.create_connection(("127.0.0.1", srv.port), timeout=2):
+            pass
+        with pytest.raises(OSError), socket.create_connection(("192.0.2.1", 80), timeout=2):
+            pass
+    assert os.stat("/proc/thread-self/ns/net").st_ino == before

@@ -218,6 +218,40 @@ def test_no_evidence_still_proposes(repo: tuple[Path, str], tmp_path: Path) -> N
     assert git(wt, "rev-list", "--count", f"{champion}..HEAD") == "1"
 
 
+@pytest.mark.parametrize("extreme", ["lo", "hi"])
+def test_every_knob_at_its_bounds_passes_the_harness_tests(repo: tuple[Path, str],
+                                                          extreme: str) -> None:
+    """The catalogue's bounds lie inside what the baseline's own tests accept: every knob at
+    its lower (rules off) or upper (rules on) bound at once still passes them."""
+    import subprocess
+    import sys
+
+    wt, _ = repo
+    for knob in KNOBS.values():
+        if knob.kind == "float":
+            value: Any = knob.lo if extreme == "lo" else knob.hi
+        elif knob.kind == "int":
+            value = int(knob.lo if extreme == "lo" else knob.hi)
+        elif knob.kind == "choice":
+            value = knob.choices[0 if extreme == "lo" else -1]
+        else:
+            value = extreme == "hi"
+        m = wt / "harness.yaml"
+        m.write_text(set_yaml_scalar(m.read_text(), knob.key.split("."), value))
+        p = wt / "prompt.md"
+        text = p.read_text()
+        if knob.kind == "bool":
+            text = set_prompt_rule(text, knob.key, bool(value), knob.rule)
+        else:
+            text = set_prompt_value(text, knob.key, value) or text
+        p.write_text(text)
+    load_manifest(wt)
+    proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider",
+                           "--rootdir", str(wt), "tests"], cwd=wt, capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0, proc.stdout[-3000:]
+
+
 # --------------------------------------------------------------------------- the edits
 
 
