@@ -111,7 +111,10 @@ def main() -> None:
     ap.add_argument("--height", type=int, default=720)
     ap.add_argument("--points", type=int, default=50_000)
     ap.add_argument("--shots", type=int, default=20, help="measured screenshots per method")
-    ap.add_argument("--ack-frames", type=int, default=2)
+    ap.add_argument("--ack-frames", type=int, default=1)
+    ap.add_argument("--think-s", type=float, default=0.5,
+                    help="pause before each update, as a model's turn leaves one")
+    ap.add_argument("--capture", default="canvas", choices=["canvas", "page", "get_render"])
     ap.add_argument("--format", default="png", choices=["png", "jpeg"])
     ap.add_argument("--idle-s", type=float, default=10.0, help="idle CPU window")
     ap.add_argument("--get-render", type=int, default=5,
@@ -128,11 +131,13 @@ def main() -> None:
 
     load0 = os.getloadavg()
     out: dict[str, Any] = {"width": args.width, "height": args.height, "format": args.format,
-                           "ack_frames": args.ack_frames}
+                           "ack_frames": args.ack_frames, "capture": args.capture,
+                           "think_s": args.think_s}
     # perception renders big enough that the cloud holds the asked number of points
     control = CameraInterface.Config(cloud_width=480, cloud_height=360)
     cfg = ViserInterface.Config(width=args.width, height=args.height, points=args.points,
                                 ack_frames=args.ack_frames, image_format=args.format,
+                                capture=args.capture,
                                 control=control)
     t_build = time.perf_counter()
     iface = ViserInterface(cfg)  # prewarm: server and browser start now
@@ -160,10 +165,19 @@ def main() -> None:
 
     # screenshot after a scene update, through MCP
     lat: list[float] = []
+    lat_move: list[float] = []
+    lat_exec: list[float] = []
     acks: list[float] = []
     caps: list[float] = []
     sizes: list[int] = []
+    br = _browser.shared()
+    pids = br.pids() if br is not None else []
+    hz = os.sysconf("SC_CLK_TCK")
+    cpu_browser = 0
+    cpu_self = 0.0
     for i in range(args.shots):
+        time.sleep(args.think_s)  # the model's turn: the previous picture's frames settle
+        b0, s0 = _cpu_ticks(pids), time.process_time()
         if i % 4 == 3:
             res, _ = client.call(bridge, "execute", {})  # point cloud refreshed
         else:
@@ -175,15 +189,25 @@ def main() -> None:
         assert img, "no image content"
         sizes.append(len(img[0].data) * 3 // 4)
         lat.append(dt * 1000)
+        (lat_exec if i % 4 == 3 else lat_move).append(dt * 1000)
+        cpu_browser += _cpu_ticks(pids) - b0
+        cpu_self += time.process_time() - s0
         t = controls.timings[-1]
         acks.append(t["ack_ms"])
         caps.append(t["capture_ms"])
     out["mcp_screenshot_ms"] = {"median": round(statistics.median(lat), 1),
                                 "p90": round(_pct(lat, 0.9), 1), "min": round(min(lat), 1),
                                 "max": round(max(lat), 1), "n": len(lat)}
+    out["mcp_screenshot_after_move_ms_median"] = round(statistics.median(lat_move), 1)
+    out["mcp_screenshot_after_execute_ms_median"] = (
+        round(statistics.median(lat_exec), 1) if lat_exec else None)
     out["ack_ms_median"] = round(statistics.median(acks), 1)
     out["capture_ms_median"] = round(statistics.median(caps), 1)
     out["image_kb_median"] = round(statistics.median(sizes) / 1024, 1)
+    # CPU spent per update + screenshot: what the latency would be bounded by on idle cores
+    out["cpu_ms_per_screenshot"] = {
+        "browser": round(1000 * cpu_browser / hz / args.shots, 1),
+        "worker": round(1000 * cpu_self / args.shots, 1)}
 
     # no update in between: the floor of the method
     idle_lat = []
@@ -203,9 +227,6 @@ def main() -> None:
                         "total": round((mem["process"] + mem["browser"]) / 2**20)}
 
     # idle CPU: what the page costs between screenshots
-    br = _browser.shared()
-    pids = br.pids() if br is not None else []
-    hz = os.sysconf("SC_CLK_TCK")
     c0, w0 = _cpu_ticks(pids), time.perf_counter()
     time.sleep(args.idle_s)
     c1, w1 = _cpu_ticks(pids), time.perf_counter()

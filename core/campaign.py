@@ -41,7 +41,7 @@ from .rollout import read_record
 from .spec import CampaignSpec, dump_resolved
 
 #: spec fields that may change between runs of one campaign
-MUTABLE_FIELDS = ("nodes", "budget_usd", "prices")
+MUTABLE_FIELDS = ("nodes", "budget_usd", "prices", "heldout_baseline")
 
 
 class Reporter(Protocol):
@@ -592,7 +592,10 @@ class Campaign:
         if self.heldout is None:
             return []
         out = []
-        for name, sha in self.node_commits(champion, self.nodes):
+        nodes = self.node_commits(champion, self.nodes)
+        if self.spec.heldout_baseline and self._baseline != champion:
+            nodes.insert(1, ("baseline", self._baseline))
+        for name, sha in nodes:
             ev = self.evaluate(sha, self.heldout, self._label(sha, "heldout"))
             if not self.journal_has("heldout", commit=sha):
                 self.journal.append("heldout", node=name, commit=sha, successes=ev.successes,

@@ -23,7 +23,8 @@ ALWAYS_PROTECTED = (".hevo/**",)
 
 def is_protected(path: str, patterns: tuple[str, ...]) -> str | None:
     """The pattern ``path`` matches, if any. A pattern matches the path itself, or everything
-    under it when it names a folder (``tests`` protects ``tests/x.py``)."""
+    under it when it names a folder (``tests`` protects ``tests/x.py``). Patterns of the form
+    ``file.yaml:key.path`` protect one key of a YAML file (checked by :func:`check`)."""
     for pat in (*ALWAYS_PROTECTED, *patterns):
         p = pat.rstrip("/")
         if fnmatch.fnmatchcase(path, p) or path.startswith(p + "/") \
@@ -69,7 +70,10 @@ def check(repo: HarnessRepo, champion: str, worktree: Path, protected: tuple[str
         failures.append("empty_commit")
         reasons.append("the commit changes nothing")
         return done()
-    hits = [(p, pat) for p in changed if (pat := is_protected(p, protected))]
+    path_pats = tuple(p for p in protected if ":" not in p)
+    key_pats = tuple(p for p in protected if ":" in p)
+    hits = [(p, pat) for p in changed if (pat := is_protected(p, path_pats))]
+    hits += _protected_keys(repo, champion, head, changed, key_pats)
     if hits:
         failures.append("protected_path")
         reasons.append("touches protected path(s): " + ", ".join(f"{p} (protected by {pat!r})"
@@ -97,6 +101,34 @@ def check(repo: HarnessRepo, champion: str, worktree: Path, protected: tuple[str
             tail = "\n".join(out.strip().splitlines()[-15:])
             reasons.append(f"the harness's tests failed:\n{tail}")
     return done(changed, out)
+
+
+def _protected_keys(repo: HarnessRepo, champion: str, head: str, changed: tuple[str, ...],
+                    patterns: tuple[str, ...]) -> list[tuple[str, str]]:
+    """``file.yaml:a.b`` protects one key of a YAML file (``harness.yaml:guide.pick``)."""
+    import yaml
+
+    from .harness import git
+
+    out = []
+    for pat in patterns:
+        fname, _, keypath = pat.partition(":")
+        if fname not in changed:
+            continue
+
+        def value(rev: str, fname: str = fname, keypath: str = keypath) -> object:
+            text = git(repo.path, "show", f"{rev}:{fname}", check=False)
+            try:
+                cur: object = yaml.safe_load(text) if text else None
+            except yaml.YAMLError:
+                return "(unparseable)"
+            for k in keypath.split(".") if keypath else []:
+                cur = cur.get(k) if isinstance(cur, dict) else None
+            return cur
+
+        if value(champion) != value(head):
+            out.append((f"{fname} key {keypath}", pat))
+    return out
 
 
 _LOAD_SNIPPET = """

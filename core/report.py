@@ -22,12 +22,17 @@ def summarize(st: dict[str, Any]) -> dict[str, Any]:
     final = promoted[-1]["challenger_successes"] if promoted else base
     held = st["heldout"]
     champ_held = next((h for h in held if h["node"] == "final champion"), None)
+    base_held = next((h for h in held if h["node"] == "baseline"), None)
+    if base_held is None and champ_held is not None and st["champion"] == st["baseline"]:
+        base_held = champ_held  # no promotion: the baseline is the final champion
+    held = [h for h in held if h["node"] != "baseline"]
     rates = [h["successes"] / h["n"] for h in held if h["n"]]
     return {
         "name": st["name"], "selector": st["selector"], "b": b, "rounds": len(rounds),
         "baseline": base, "final": final, "final_round": final_round,
         "promotions": len(promoted),
         "heldout_final": (champ_held["successes"] / champ_held["n"]) if champ_held else None,
+        "heldout_baseline": (base_held["successes"] / base_held["n"]) if base_held else None,
         "heldout_mean": sum(rates) / len(rates) if rates else None,
         "heldout_min": min(rates) if rates else None,
         "heldout_max": max(rates) if rates else None,
@@ -55,16 +60,18 @@ def table_rows(summaries: list[dict[str, Any]]) -> list[list[str]]:
                 f"{_pct(s['heldout_mean'])} ({_pct(s['heldout_min'])}-{_pct(s['heldout_max'])}, "
                 f"{s['heldout_nodes']} nodes)")
         rows.append([s["name"], s["selector"] or "", str(s["b"]), train,
-                     f"{s['promotions']} of {s['rounds']}", _pct(s["heldout_final"]), node])
+                     f"{s['promotions']} of {s['rounds']}", _pct(s["heldout_baseline"]),
+                     _pct(s["heldout_final"]), node])
     return rows
 
 
 HEADER = ["campaign", "selector", "B", "training success baseline -> final champion",
-          "promotions", "held-out final champion", "held-out node mean (range)"]
+          "promotions", "held-out baseline", "held-out final champion",
+          "held-out node mean (range)"]
 
 
 SHORT_HEADER = ["campaign", "selector", "B", "train: baseline -> champion", "promotions",
-                "held-out champion", "held-out nodes: mean (range)"]
+                "held-out baseline", "held-out champion", "held-out nodes: mean (range)"]
 
 
 def markdown(statuses: list[dict[str, Any]], plot_name: str) -> str:

@@ -131,6 +131,8 @@ class CampaignSpec(_Strict):
     rounds: int = Field(ge=0, le=1000, description="Rounds T.")
     nodes: int = Field(1, ge=1, le=50, description="Held-out nodes: the final champion plus "
                        "nodes-1 other challengers spread over the rounds.")
+    heldout_baseline: bool = Field(True, description="Also evaluate the baseline harness on the "
+                                   "held-out cases (the reference the paper reports).")
     rollout: RolloutSection = RolloutSection()
     gate: GateSection = GateSection()
     early_stop: bool = Field(True, description="Stop a challenger's evaluation once the "

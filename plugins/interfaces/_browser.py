@@ -69,6 +69,16 @@ NO_HEARTBEAT = """(() => {
   };
 })();"""
 
+#: For the agent's page (injected before viser's scripts): ``document.hidden`` reads true, so
+#: viser applies each message batch the moment it arrives (its own path for background tabs)
+#: instead of inside the next animation frame. An update then needs one frame, not two, before
+#: it is drawn: about half the latency of a picture. (Parking the page's frames between pictures
+#: was tried too: react-three-fiber then replays up to 60 queued frames, far worse.)
+APPLY_ON_ARRIVAL = """(() => {
+  Object.defineProperty(Document.prototype, 'hidden', { get() { return true; },
+                                                        configurable: true });
+})();"""
+
 # Resolves when `pattern` matches the page's text (a MutationObserver sees the DOM commit that
 # carries it), then after `frames` animation frames; null on a timeout.
 _WAIT_TEXT = """async ([pattern, frames, timeoutMs]) => {

@@ -72,8 +72,11 @@ class _WatchedScene(Scene):
     def cameras(self) -> list[str]:
         return self._s.cameras()
 
-    def render(self, camera: str, width: int, height: int, depth: bool = True) -> Any:
-        return self._s.render(camera, width, height, depth)
+    def render(self, camera: str, width: int, height: int, depth: bool = True,
+               segmentation: bool | None = None) -> Any:
+        if segmentation is None:  # scenes written before the parameter keep working
+            return self._s.render(camera, width, height, depth)
+        return self._s.render(camera, width, height, depth, segmentation)
 
     def eef_pose(self) -> Pose:
         return self._s.eef_pose()
@@ -301,8 +304,10 @@ class ViserInterface(Interface):
                         "interface keep working.")
         points: int = Field(default=50000, ge=100, le=2_000_000,
                             description="Most points of the GUI's point cloud.")
-        point_size: float = Field(default=0.006, gt=0.0, le=0.1,
-                                  description="Side of a drawn point, metres.")
+        point_size: float = Field(
+            default=0.005, gt=0.0, le=0.1,
+            description="Side of a drawn point, metres. Software WebGL pays for every pixel "
+                        "a point covers: 6 mm costs about half again as much per frame as 4.5 mm.")
         grid_cell_m: float = Field(
             default=0.05, gt=0.0, le=1.0,
             description="Cell of the metric grid on the workspace floor; every second line is "
@@ -324,10 +329,11 @@ class ViserInterface(Interface):
                         "compositor screenshot of the viewport after the acknowledgement; "
                         "get_render: viser renders the canvas on request (slowest).")
         ack_frames: int = Field(
-            default=2, ge=1, le=10,
+            default=1, ge=1, le=10,
             description="Animation frames waited after the page has committed the update (its "
-                        "token is in the DOM) before the picture is taken; the first of them "
-                        "draws the update, the second is a margin.")
+                        "token is in the DOM) before the picture is taken. The first draws the "
+                        "committed update (viser's own get_render captures at that frame); more "
+                        "are a margin, each costing a frame.")
         ack_timeout_s: float = Field(
             default=30.0, gt=0.0, le=300.0,
             description="A page that does not acknowledge within this is treated as crashed.")
@@ -340,6 +346,11 @@ class ViserInterface(Interface):
             description="Let the agent's page redraw once a second while idle (viser's safety "
                         "net). Off: an idle page costs no CPU; every update hevo sends, and "
                         "every screenshot, asks for frames anyway.")
+        apply_on_arrival: bool = Field(
+            default=True,
+            description="The agent's page applies each update as it arrives (viser's path for "
+                        "a background tab) rather than in its next frame, so a picture waits "
+                        "for one frame instead of two.")
         restart_tries: int = Field(
             default=2, ge=0, le=10,
             description="Times a screenshot replaces a crashed page or browser and tries again "
@@ -484,7 +495,8 @@ class ViserInterface(Interface):
                 self._browser = _browser.acquire(cfg.chromium, tuple(cfg.browser_args))
             t0 = time.monotonic()
             scripts = (() if cfg.antialias else (_browser.NO_ANTIALIAS,)) + \
-                (() if cfg.idle_redraw else (_browser.NO_HEARTBEAT,))
+                (() if cfg.idle_redraw else (_browser.NO_HEARTBEAT,)) + \
+                ((_browser.APPLY_ON_ARRIVAL,) if cfg.apply_on_arrival else ())
             page = self._browser.new_page(cfg.width, cfg.height, scripts)
             try:
                 page.goto(f"http://127.0.0.1:{self.port}/?fixedDpr=1")

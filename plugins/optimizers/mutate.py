@@ -28,6 +28,7 @@ from pydantic import Field
 
 MANIFEST = "harness.yaml"
 CHANGE_RE = re.compile(r"\[change: ([^\]=\s]+)=([^\]\s]+)\]")
+SUBJECT_RE = re.compile(r"^mutate: (\S+) (\S+) -> \S+ \[change: ")
 MARKER_FMT = "[{key}]"
 BOLD_BEFORE = re.compile(r"\*\*([^*]+)\*\*[^\[\]*]*$")
 NUMBER = re.compile(r"-?\d+(?:\.\d+)?")
@@ -469,6 +470,7 @@ class MutateOptimizer(Optimizer):
                         "rejected log and the protected paths).")
 
     config: Config
+    _explored: str | None = None  # the mechanism the last proposal explored, if any
 
     # ---- evidence
 
@@ -503,9 +505,10 @@ class MutateOptimizer(Optimizer):
 
     def propose(self, request: ProposalRequest) -> Proposal:
         wt = request.worktree
+        self._explored = None
         rng = np.random.default_rng([int(request.seed), int(request.round),
                                      int(request.attempt), int(self.config.seed_offset)])
-        avoid = self._rejected_ids(request)
+        avoid = self._rejected_ids(request) | self._reverts(request)
         head = _git(wt, "rev-parse", "HEAD")
         if request.repair:
             failed = CHANGE_RE.search(_git(wt, "log", "-1", "--format=%B", head, check=False))
@@ -574,10 +577,12 @@ class MutateOptimizer(Optimizer):
         best = [k for k, v in mechs if v == top and k not in GENERIC] or [mechs[0][0]]
         first = str(rng.choice(best))
         rest = [k for k, _ in mechs if k != first]
+        self._explored = None
         if rest and rng.random() < self.config.explore_prob:
             counts = np.array([v for k, v in mechs if k != first], float)
             first = str(rng.choice(rest, p=counts / counts.sum()))
             rest = [k for k, _ in mechs if k != first]
+            self._explored = first
         return [first, *rest]
 
     def _rejected_ids(self, request: ProposalRequest) -> set[str]:
@@ -591,6 +596,16 @@ class MutateOptimizer(Optimizer):
                 for m in CHANGE_RE.finditer(msg):
                     ids.add(f"{m.group(1)}={m.group(2)}")
         return ids
+
+    def _reverts(self, request: ProposalRequest) -> set[str]:
+        """Change ids that would undo a change the champion was promoted with."""
+        out: set[str] = set()
+        log = _git(request.worktree, "log", "--format=%s", request.champion, check=False)
+        for line in log.splitlines():
+            m = SUBJECT_RE.match(line)
+            if m:
+                out.add(f"{m.group(1)}={m.group(2)}")
+        return out
 
     def _draw(self, rem: Remedy, raw: dict[str, Any], rng: np.random.Generator
               ) -> Change | None:
@@ -673,6 +688,7 @@ class MutateOptimizer(Optimizer):
         else:
             prompt_note = f"{prompt_file}: does not state it, unchanged"
 
+        top_count = max([v for k, v in self.mechanisms(evidence) if k not in GENERIC] or [0])
         n = int(evidence.get("n", 0))
         succ = int(evidence.get("successes", 0))
         counts = evidence.get("signature_counts") or {}
@@ -682,10 +698,13 @@ class MutateOptimizer(Optimizer):
         sig_text = ", ".join(f"{k} x{v}" for k, v in counts.items()) or "none"
         how = ""
         if change.step is not None:
-            sizes = ", ".join(_fmt_value(s * self.config.step_scale) for s in knob.steps)
+            def num(v: float) -> str:
+                return str(max(1, round(v))) if knob.kind == "int" else _fmt_value(v)
+
+            sizes = ", ".join(num(s * self.config.step_scale) for s in knob.steps)
             how = (f"; direction drawn with p={self.config.expected_direction_prob:g} of going "
                    f"the suggested way ({'it did' if change.expected else 'it did not'}), step "
-                   f"{_fmt_value(abs(change.step))} of {{{sizes}}}")
+                   f"{num(abs(change.step))} of {{{sizes}}}")
         subject = (f"mutate: {change.key} {_fmt_value(change.old)} -> {_fmt_value(change.new)} "
                    f"[change: {change.change_id}]")
         direction = ""
@@ -695,9 +714,15 @@ class MutateOptimizer(Optimizer):
         body = [
             f"Evidence: {succ}/{n} successes on {evidence.get('case_set', '?')}; failure "
             f"signatures: {sig_text}.",
-            f"Mechanism: {mech} ({mech_count} of {failures} failed cases"
-            + (f": {', '.join(cases[:8])}{', ...' if len(cases) > 8 else ''}" if cases else "")
-            + ").",
+            (f"Mechanism: none left to address ({failures} failed cases); an exploratory "
+             "change." if mech == "exploration" else
+             f"Mechanism: {mech} ({mech_count} of {failures} failed cases"
+             + (f": {', '.join(cases[:8])}{', ...' if len(cases) > 8 else ''}" if cases else "")
+             + ")" + (f"; a less frequent mechanism, explored with p="
+                      f"{self.config.explore_prob:g}" if mech == self._explored else
+                      "; the more frequent ones had no change left to try"
+                      if mech_count < top_count else "")
+             + "."),
             f"Suspected cause: {change.remedy.cause}.",
             f"Change: {change.key} {_fmt_value(change.old)} -> {_fmt_value(change.new)} in "
             f"{MANIFEST}; {prompt_note}.",

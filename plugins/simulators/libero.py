@@ -219,6 +219,9 @@ def setup_libero(config_dir: str | None = None, link_assets: bool = True) -> Pat
             os.environ["LIBERO_CONFIG_PATH"] = folder
         os.environ.setdefault("MPLCONFIGDIR", os.path.join(folder, "matplotlib"))
         os.environ.setdefault("MUJOCO_GL", "egl")
+        from .robosuite import quiet_robosuite
+
+        quiet_robosuite()
         try:
             # LIBERO prints its config and gym's deprecation notice on stdout
             with contextlib.redirect_stdout(io.StringIO()):

@@ -44,12 +44,26 @@ class _Task:
     workspace: Bounds
 
 
+_NOISE = ("setup_macros.py", "robosuite_models", "mink-based", "Loading controller configuration",
+          "No private macro file", "private macro file")
+
+
 def quiet_robosuite() -> None:
-    """robosuite logs every controller load at INFO on the console; a campaign's output is
-    the progress bars. Warnings and errors still show."""
+    """robosuite logs at import (optional packages it lacks) and on every controller load; a
+    campaign's console is its progress bars. Other warnings and errors still show. Call before
+    importing robosuite."""
     import logging
 
-    logging.getLogger("robosuite_logs").setLevel(logging.WARNING)
+    logger = logging.getLogger("robosuite_logs")
+    if not any(getattr(f, "hevo", False) for f in logger.filters):
+        class _Quiet(logging.Filter):
+            hevo = True
+
+            def filter(self, record: logging.LogRecord) -> bool:
+                msg = record.getMessage()
+                return record.levelno >= logging.ERROR or not any(n in msg for n in _NOISE)
+
+        logger.addFilter(_Quiet())
 
 
 def _can_bodies(env: Any) -> dict[str, list[str]]:
@@ -435,10 +449,10 @@ class RobosuiteSimulator(Simulator):
         env = self._envs.get(task_name)
         if env is not None:
             return env
+        quiet_robosuite()
         import robosuite
         from robosuite.controllers import load_composite_controller_config
 
-        quiet_robosuite()
         c = self.config
         controller = load_composite_controller_config(controller=None, robot=c.robot)
         env = robosuite.make(

@@ -335,3 +335,23 @@ def test_the_users_checkout_is_never_touched(fake_campaign: Make) -> None:
     assert not (h / ".hevo").exists()
     wts = h / ".git" / "worktrees"
     assert not wts.exists() or os.listdir(wts) == []
+
+
+def test_a_protected_yaml_key_is_checked_by_value(tmp_path: Path) -> None:
+    """``harness.yaml:guide.lift`` protects one key: changing it fails, changing another key of
+    the same file passes."""
+    from importlib.resources import files
+
+    from hevo.core.harness import HarnessRepo, git, init_harness
+
+    repo = tmp_path / "h"
+    base = init_harness(repo, str(files("hevo.testing") / "fake_harness"))
+    r = HarnessRepo(repo, "keys")
+    wt = r.add_worktree(tmp_path / "wt", base)
+    text = (wt / "harness.yaml").read_text()
+    (wt / "harness.yaml").write_text(text.replace("lift: 0.1", "lift: 0.2"))
+    git(wt, "commit", "-qam", "raise the lift")
+    hit = check(r, base, wt, ("harness.yaml:guide.lift",), run_tests=False)
+    assert not hit.passed and hit.failures == ("protected_path",)
+    assert "guide.lift" in hit.reasons[0]
+    assert check(r, base, wt, ("harness.yaml:guide.grasp_offset",), run_tests=False).passed

@@ -10,6 +10,7 @@ import base64
 import concurrent.futures
 import importlib.util
 import os
+import re
 import statistics
 import sys
 import textwrap
@@ -211,14 +212,17 @@ def test_calls_run_on_the_real_simulator_and_return_images(http_rollout: Any) ->
     assert png_size(images(res)[0]) == SHOT
     res = client.call("locate", {"object": "cube"})
     assert not res.is_error
-    center = res.structured_content["center"]
+    m = re.search(r"centre \(([-0-9.]+), ([-0-9.]+), ([-0-9.]+)\)", text(res))
+    assert m, text(res)
+    center = [float(v) for v in m.groups()]
     truth = scene.object_position("cube")
     assert sum((a - b) ** 2 for a, b in zip(center, truth, strict=True)) ** 0.5 < 0.03
     before = scene.eef_pose().pos
     client.call("move_target", {"dz": -0.04})
     res = client.call("execute")
     assert not res.is_error, text(res)
-    assert res.structured_content["steps"] > 0
+    steps = re.search(r"in (\d+) steps", text(res))
+    assert steps and int(steps.group(1)) > 0, text(res)
     assert scene.eef_pose().pos[2] < before[2] - 0.02  # the real arm moved
     kinds = [e.name for e in session.timeline if e.kind == "feedback"]
     assert "execute" in kinds and "target" in kinds  # controller feedback on the timeline
@@ -310,6 +314,6 @@ def test_stdio_server_in_a_child_process(tmp_path: Path) -> None:
         bad = client.call("locate", {"object": "unicorn"})
         assert bad.is_error and "unknown object" in text(bad)
         res = client.call("get_state")
-        assert not res.is_error and res.structured_content["executes"] == 0
+        assert not res.is_error and "executes used: 0" in text(res)
     finally:
         client.close()

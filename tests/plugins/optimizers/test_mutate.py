@@ -20,6 +20,7 @@ from hevo.plugins.optimizers.mutate import (
     set_prompt_value,
     set_yaml_scalar,
 )
+from hevo.plugins.optimizers.mutate import _fmt_value as _fmt
 from hevo.testing import check_plugin
 from pydantic import ValidationError
 
@@ -171,6 +172,21 @@ def test_rejected_commit_messages_are_read(repo: tuple[Path, str], tmp_path: Pat
     again = opt.propose(request(wt, champion, ev, rejected=(
         RejectedEntry(round=1, commit=sha, summary="", reason="regressed"),)))
     assert again.detail["change_id"] != p.detail["change_id"]
+
+
+def test_promoted_changes_are_not_reverted(repo: tuple[Path, str], tmp_path: Path) -> None:
+    wt, base = repo
+    opt = MutateOptimizer()
+    first = opt.propose(request(wt, base, evidence(tmp_path, {"never_grasped": 7}))).detail
+    champion = git(wt, "rev-parse", "HEAD")  # promoted
+    revert = f"{first['key']}={_fmt(first['old'])}"
+    done = evidence(tmp_path / "all-ok", {}, successes=10)
+    for seed in range(25):
+        git(wt, "reset", "-q", "--hard", champion)
+        d = opt.propose(request(wt, champion, done, seed=seed, round=2)).detail
+        assert d["change_id"] != revert
+        assert d["mechanism"] == "exploration"
+    assert "Mechanism: none left to address" in git(wt, "log", "-1", "--format=%B")
 
 
 def test_protected_paths_are_respected(repo: tuple[Path, str], tmp_path: Path) -> None:
