@@ -21,6 +21,17 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("spec", type=Path)
     r.add_argument("--nodes", type=int, default=None,
                    help="held-out nodes: the final champion plus K-1 challengers over the rounds")
+    r.add_argument("--live", action="store_true",
+                   help="print a URL per running rollout where you can watch its GUI (read-only)")
+
+    t = sub.add_parser("try", help="run one rollout with the live view and keep its frames")
+    t.add_argument("spec", type=Path)
+    t.add_argument("--case", required=True, help="TASK:SEED")
+    t.add_argument("--harness", default=None,
+                   help="a ref of the spec's harness repository (default: its base ref) or a "
+                   "harness folder")
+    t.add_argument("--out", type=Path, default=None, help="default: RESULTS_DIR/try/CASE-TIME")
+    t.add_argument("--hold", action="store_true", help="keep the live view open until Enter")
 
     v = sub.add_parser("validate", help="check a spec without running anything")
     v.add_argument("spec", type=Path)
@@ -106,7 +117,14 @@ def cmd_run(args: argparse.Namespace) -> int:
     console = Console(highlight=False)
     console.print(f"campaign [bold]{spec.name}[/]: {spec.rounds} rounds, B={len(spec.train_set())}"
                   f", selector {spec.selector.type}, results in {spec.results_dir}")
-    with RichReporter(console) as rep:
+    import contextlib
+
+    live_ctx: Any = contextlib.nullcontext()
+    if args.live:
+        from .live import live_session
+
+        live_ctx = live_session(lambda v: console.print(v.line(), markup=False))
+    with live_ctx, RichReporter(console) as rep:
         result = Campaign(spec, reporter=rep, nodes=args.nodes).run()
     if result.stopped:
         console.print(f"[yellow]stopped:[/] {result.stopped}")
@@ -164,6 +182,25 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_try(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from .live import try_case, try_out_dir
+    from .models import Case
+    from .spec import load_spec
+
+    console = Console(highlight=False)
+    out = args.out or try_out_dir(load_spec(args.spec).results_dir, Case.parse(args.case))
+    hold = (lambda: input("rollout done; press Enter to close the live view ")) if args.hold \
+        else None
+    r = try_case(args.spec, args.case, args.harness, out,
+                 on_view=lambda v: console.print(v.line(), markup=False), hold=hold)
+    console.print(f"{r.case.key}: {'success' if r.success else 'failure'} ({r.exit_reason}, "
+                  f"{r.tool_calls} tool calls, {r.wall_s:.1f} s); record and {len(r.frames)} "
+                  f"frames in {out}")
+    return 0
+
+
 def cmd_eval(args: argparse.Namespace) -> int:
     from rich.console import Console
 
@@ -187,6 +224,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 _COMMANDS: dict[str, Any] = {
     "eval": cmd_eval,
+    "try": cmd_try,
     "run": cmd_run,
     "validate": cmd_validate,
     "status": cmd_status,

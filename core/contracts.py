@@ -231,7 +231,7 @@ class Controls(abc.ABC):
 
     @abc.abstractmethod
     def views(self) -> list[str]:
-        """Named views :meth:`screenshot` accepts."""
+        """Named views :meth:`screenshot` accepts; the first is the default view."""
 
     @abc.abstractmethod
     def screenshot(self, view: str | None = None, width: int | None = None,

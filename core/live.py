@@ -210,6 +210,11 @@ def _export_harness(repo: Path, ref: str, dest: Path) -> str:
     return sha
 
 
+def try_out_dir(results_dir: Path, case: Case) -> Path:
+    """Where ``hevo try`` keeps a rollout by default: ``<results_dir>/try/<case>-<time>``."""
+    return Path(results_dir) / "try" / f"{case.slug}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
 def try_case(spec_path: Path, case: str | Case, harness_ref: str | None = None,
              out_dir: Path | None = None, on_view: Callable[[LiveView], None] | None = None,
              max_frames: int = 1000, hold: Callable[[], None] | None = None) -> Rollout:
@@ -254,8 +259,7 @@ def try_case(spec_path: Path, case: str | Case, harness_ref: str | None = None,
 
         raise SpecError([f"--case: {unknown_name('task', c.task, tasks)}"], str(spec_path))
 
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    out = Path(out_dir) if out_dir is not None else spec.results_dir / "try" / f"{c.slug}-{stamp}"
+    out = Path(out_dir) if out_dir is not None else try_out_dir(spec.results_dir, c)
     out.mkdir(parents=True, exist_ok=True)
     if harness_ref is not None and Path(harness_ref).is_dir():
         harness_dir, sha = Path(harness_ref).resolve(), f"folder:{Path(harness_ref).resolve()}"

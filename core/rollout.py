@@ -72,6 +72,9 @@ def run_rollout(job: RolloutJob, world_: RolloutWorld | None = None) -> Rollout:
         agent: TaskAgent = w.get("agent", job.components["agent"])
         harness = LoadedHarness(Path(job.harness_dir))
         scene = sim.open(job.case)
+        from .live import set_context
+
+        set_context(case=job.case.key, label=job.label)
         controls = iface.open(scene)
         toolbox = harness.build_tools(controls)
         session = AgentSession(

@@ -35,8 +35,9 @@ def hevo_register_simulators() -> list[type[Any]]:
 @hookimpl
 def hevo_register_interfaces() -> list[type[Any]]:
     from .interfaces.camera import CameraInterface
+    from .interfaces.viser import ViserInterface
 
-    return [CameraInterface]
+    return [CameraInterface, ViserInterface]
 
 
 @hookimpl

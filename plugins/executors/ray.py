@@ -423,15 +423,18 @@ class RayExecutor(Executor):
 
         fn = ray.remote(num_cpus=0, max_retries=1)(probe_task)
         ref = fn.options(runtime_env=self._task_env).remote(components)
+        fix = ("Fix: install hevo and the spec's plugins on every node (the same versions as "
+               "here), or ship them with runtime_env (pip / py_modules)")
         try:
             info = ray.get(ref, timeout=self.config.probe_timeout_s)
-        except Exception as e:
+        except ray.exceptions.GetTimeoutError as e:
             ray.cancel(ref, force=True)
-            raise PluginError(
-                f"executor ray: a worker could not start hevo within {self.config.probe_timeout_s:g}"
-                f" s: {type(e).__name__}: {str(e)[:800]}. Fix: install hevo and the spec's plugins "
-                "on every node (the same versions as here), or ship them with "
-                "runtime_env (pip / py_modules)") from e
+            raise PluginError(f"executor ray: no worker started hevo within "
+                              f"{self.config.probe_timeout_s:g} s (probe_timeout_s). {fix}") from e
+        except Exception as e:
+            cause = getattr(e, "cause", None) or e  # a RayTaskError wraps the worker's error
+            raise PluginError(f"executor ray: a worker could not load hevo's plugins: "
+                              f"{type(cause).__name__}: {str(cause).strip()[-800:]}. {fix}") from e
         if info["hevo"] != __version__:
             raise PluginError(f"executor ray: the workers run hevo {info['hevo']}, this driver "
                               f"hevo {__version__}. Install the same version on the cluster")
