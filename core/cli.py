@@ -191,8 +191,10 @@ def cmd_try(args: argparse.Namespace) -> int:
 
     console = Console(highlight=False)
     out = args.out or try_out_dir(load_spec(args.spec).results_dir, Case.parse(args.case))
-    hold = (lambda: input("rollout done; press Enter to close the live view ")) if args.hold \
-        else None
+    def wait_for_enter() -> None:
+        input("rollout done; press Enter to close the live view ")
+
+    hold = wait_for_enter if args.hold else None
     r = try_case(args.spec, args.case, args.harness, out,
                  on_view=lambda v: console.print(v.line(), markup=False), hold=hold)
     console.print(f"{r.case.key}: {'success' if r.success else 'failure'} ({r.exit_reason}, "

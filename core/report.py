@@ -133,7 +133,16 @@ def plot(statuses: list[dict[str, Any]], out: Path) -> None:
         pr = [(r["round"], 100 * r["challenger_successes"] / b) for r in st["rounds"]
               if r["promoted"] and r["challenger_successes"] is not None]
         rj = [(r["round"], 100 * r["challenger_successes"] / b) for r in st["rounds"]
-              if not r["promoted"] and r["challenger_successes"] is not None]
+              if not r["promoted"] and r["challenger_successes"] is not None
+              and not r.get("saved")]
+        # stopped early: the count is a lower bound; the full count lay between it and the
+        # champion's (it could no longer beat it), drawn as a range
+        early = [(r["round"], 100 * r["challenger_successes"] / b,
+                  100 * (r["challenger_successes"] + r["saved"]) / b, 100 * r["champion_successes"] / b)
+                 for r in st["rounds"] if not r["promoted"] and r.get("saved")]
+        for x, lo, hi, champ in early:
+            ax.vlines(x, lo, min(hi, champ), color=col, alpha=0.5, lw=1.5)
+            ax.scatter([x], [lo], marker="x", s=40, color=col, alpha=0.7, zorder=3)
         if pr:
             ax.scatter([x for x, _ in pr], [y for _, y in pr], marker="^", s=60, color=col,
                        zorder=3)
@@ -142,6 +151,8 @@ def plot(statuses: list[dict[str, Any]], out: Path) -> None:
                        alpha=0.7, zorder=3)
     ax.scatter([], [], marker="^", color="k", label="promoted challenger")
     ax.scatter([], [], marker="x", color="k", label="rejected challenger")
+    if any(r.get("saved") for st in statuses for r in st["rounds"]):
+        ax.vlines([], [], [], color="k", alpha=0.5, label="rejected, stopped early: possible range")
     ax.plot([], [], ls=":", color="k", label="baseline")
     from matplotlib.ticker import MaxNLocator
 
@@ -176,7 +187,7 @@ def report(run_dirs: list[Path], out: Path | None = None) -> Path:
     t = Table(*SHORT_HEADER, title="hevo report")
     for row in table_rows([summarize(s) for s in statuses]):
         t.add_row(*row)
-    c = Console(highlight=False)
+    c = Console(highlight=False, width=None if Console().is_terminal else 140)
     c.print(t)
     c.print(f"wrote {out / 'report.md'} and {out / 'training.png'}")
     return out

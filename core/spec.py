@@ -103,8 +103,8 @@ class ModelPrice(_Strict):
         cached = int(usage.cached_input_tokens)
         cached_price = (self.cached_input_per_mtok if self.cached_input_per_mtok is not None
                         else self.input_per_mtok)
-        return ((usage.input_tokens - cached) * self.input_per_mtok + cached * cached_price
-                + usage.output_tokens * self.output_per_mtok) / 1e6
+        return float((usage.input_tokens - cached) * self.input_per_mtok + cached * cached_price
+                     + usage.output_tokens * self.output_per_mtok) / 1e6
 
 
 class CacheSection(_Strict):

@@ -37,6 +37,7 @@ def load_status(run_dir: Path) -> dict[str, Any]:
             "promoted": bool(dec.get("promote")), "reason": dec.get("reason", ""),
             "gate_attempts": rd["attempts"], "summary": rd.get("summary", ""),
             "statistic": dec.get("statistic", {}),
+            "saved": rd.get("saved_rollouts", 0),
         })
     champion = started["baseline"] if started else None
     for rd in rounds:

@@ -311,9 +311,9 @@ class FakeOptimizer(Optimizer):
     def propose(self, request: ProposalRequest) -> Proposal:
         sched = self.config.schedule
         what = sched[min(request.attempt - 1, len(sched) - 1)]
-        if what == "good" and self.config.regress_prob:
-            if np.random.default_rng(request.seed).random() < self.config.regress_prob:
-                what = "regress"
+        if (what == "good" and self.config.regress_prob
+                and np.random.default_rng(request.seed).random() < self.config.regress_prob):
+            what = "regress"
         wt = request.worktree
         if request.attempt > 1:  # repair: start again from the champion
             _git(wt, "reset", "-q", "--hard", request.champion)

@@ -1,4 +1,4 @@
-from hevo.core import Pose, ToolError, Toolbox, ToolResult
+from hevo.core import Pose, Toolbox, ToolError, ToolResult
 
 
 def build_tools(controls, params):
@@ -15,7 +15,7 @@ def build_tools(controls, params):
     def move_to(x: float, y: float, z: float) -> ToolResult:
         """Move the gripper to (x, y, z) metres."""
         here = controls.robot_pose().pos
-        dist = sum((a - b) ** 2 for a, b in zip((x, y, z), here)) ** 0.5
+        dist = sum((a - b) ** 2 for a, b in zip((x, y, z), here, strict=True)) ** 0.5
         if dist > params["max_move_m"]:
             raise ToolError(f"move of {dist:.2f} m exceeds max_move_m={params['max_move_m']}")
         controls.set_target(Pose((x, y, z)))
