@@ -41,7 +41,8 @@ from .rollout import read_record
 from .spec import CampaignSpec, dump_resolved
 
 #: spec fields that may change between runs of one campaign
-MUTABLE_FIELDS = ("nodes", "budget_usd", "prices", "heldout_baseline")
+#: (the executor only says where rollouts run: a campaign started locally may resume on Ray)
+MUTABLE_FIELDS = ("nodes", "budget_usd", "prices", "heldout_baseline", "executor")
 
 
 class Reporter(Protocol):

@@ -18,8 +18,9 @@ def hevo_register_selectors() -> list[type[Any]]:
 @hookimpl
 def hevo_register_executors() -> list[type[Any]]:
     from .executors.local import LocalExecutor
+    from .executors.ray import RayExecutor
 
-    return [LocalExecutor]
+    return [LocalExecutor, RayExecutor]
 
 
 @hookimpl

@@ -42,6 +42,7 @@ BASE_SPEC: dict[str, Any] = {
     # off here so rollout counts are plain B per evaluation; tests of each feature turn it on
     "gate": {"run_tests": False},
     "early_stop": False,
+    "heldout_baseline": False,
     "cache": {"enabled": False},
     "protected_paths": ["tests"],
     "results_dir": "./run",

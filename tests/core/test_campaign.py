@@ -355,3 +355,11 @@ def test_resume_after_kill_9(fake_campaign: Make, tmp_path: Path) -> None:
             for r in status["rounds"]] == [(i, p, s, s2) for i, p, s, s2 in decisions(clean)]
     assert [(h["node"], h["successes"]) for h in status["heldout"]] == [
         (h["node"], h["successes"]) for h in clean.heldout]
+
+
+def test_the_baseline_is_evaluated_on_the_heldout_cases_as_a_reference(fake_campaign: Make) -> None:
+    c = fake_campaign(rounds=1, heldout_baseline=True)
+    result = c.run()
+    nodes = {h["node"]: h for h in result.heldout}
+    assert nodes["baseline"]["commit"] == result.baseline
+    assert nodes["final champion"]["commit"] == result.champion != result.baseline
