@@ -14,7 +14,8 @@ import time
 from pathlib import Path
 
 
-def run(workers: int, cases: list, harness: Path, out: Path) -> tuple[float, int]:
+def run(workers: int, cases: list, harness: Path, out: Path, warm: bool = False
+        ) -> tuple[float, int]:
     from hevo.core import RolloutJob
     from hevo.plugins.executors.local import LocalExecutor
 
@@ -25,6 +26,8 @@ def run(workers: int, cases: list, harness: Path, out: Path) -> tuple[float, int
                        components=comps, time_limit_s=300, max_turns=80, seed=c.seed)
             for c in cases]
     ex = LocalExecutor(LocalExecutor.Config(workers=workers))
+    if warm:  # one untimed rollout per worker: imports and the first env build are paid
+        ex.run(jobs[:workers], lambda r: None)
     t0 = time.monotonic()
     rs = ex.run(jobs, lambda r: None)
     wall = time.monotonic() - t0
@@ -36,6 +39,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--cases", type=int, default=20)
     ap.add_argument("--tasks", default="lift,stack")
+    ap.add_argument("--warm", action="store_true", help="start the workers before timing")
     a = ap.parse_args()
     from importlib.resources import files
 
@@ -45,9 +49,10 @@ def main() -> None:
     cases = [Case(task=tasks[i % len(tasks)], seed=i // len(tasks)) for i in range(a.cases)]
     harness = Path(str(files("hevo.harnesses") / "baseline"))
     with tempfile.TemporaryDirectory() as tmp:
-        one, ok1 = run(1, cases, harness, Path(tmp))
-        two, ok2 = run(2, cases, harness, Path(tmp))
-    print(f"{a.cases} cases ({a.tasks}): 1 worker {one:.1f} s ({ok1} successes), 2 workers "
+        one, ok1 = run(1, cases, harness, Path(tmp), a.warm)
+        two, ok2 = run(2, cases, harness, Path(tmp), a.warm)
+    mode = ", warm workers" if a.warm else ""
+    print(f"{a.cases} cases ({a.tasks}{mode}): 1 worker {one:.1f} s ({ok1} successes), 2 workers "
           f"{two:.1f} s ({ok2} successes): ratio {two / one:.2f} (target <= 0.6)")
 
 
