@@ -365,7 +365,12 @@ class Selector(Plugin):
 
 @dataclass(frozen=True)
 class RolloutJob:
-    """A rollout to run, self-contained so it can cross a process or machine boundary."""
+    """A rollout to run, self-contained so it can cross a process or machine boundary.
+
+    ``harness_dir`` is the exported, read-only tree of ``harness_commit`` (tree hash ``tree``),
+    never a worktree. The worker writes nothing under ``run_dir``: it returns a
+    :class:`RolloutOutcome` and the driver writes the record at ``record_path``.
+    """
 
     case: Case
     harness_commit: str
@@ -379,6 +384,28 @@ class RolloutJob:
     label: str = ""
     max_frames: int = 12
     retries: int = 2
+    tree: str = ""
+    campaign: str = ""
+    #: the spec's ``sandbox`` section (mode and limits) for the harness and agent processes
+    sandbox: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class FrameBlob:
+    """One frame the agent saw, as encoded bytes; ``event`` is its timeline index (-1: none)."""
+
+    event: int
+    data: bytes
+    format: str = "png"
+
+
+@dataclass(frozen=True)
+class RolloutOutcome:
+    """What a worker returns for one job: the rollout (``frames`` still empty) and the frames
+    to store. Only the driver turns this into files (record, frames, journal, cache)."""
+
+    rollout: Rollout
+    frames: tuple[FrameBlob, ...] = ()
 
 
 class Executor(Plugin):
@@ -387,10 +414,11 @@ class Executor(Plugin):
     kind = "executor"
 
     @abc.abstractmethod
-    def run(self, jobs: Sequence[RolloutJob], on_done: Callable[[Rollout], None],
+    def run(self, jobs: Sequence[RolloutJob],
+            on_done: Callable[[RolloutJob, RolloutOutcome], None],
             should_stop: Callable[[], bool] | None = None,
-            should_drain: Callable[[], bool] | None = None) -> list[Rollout]:
-        """Run every job; call ``on_done`` in the driver as each rollout finishes.
+            should_drain: Callable[[], bool] | None = None) -> list[RolloutOutcome]:
+        """Run every job; call ``on_done(job, outcome)`` in the driver as each rollout finishes.
 
         Called by the loop once per evaluation with the rollouts not yet recorded. A rollout that
         passes its time limit ends with ``time_limit``; a worker crash is retried (bounded) and
@@ -416,6 +444,7 @@ __all__ = [
     "Executor",
     "Feedback",
     "Frame",
+    "FrameBlob",
     "Image",
     "Interface",
     "Optimizer",
@@ -424,6 +453,7 @@ __all__ = [
     "Pose",
     "ProposalRequest",
     "RolloutJob",
+    "RolloutOutcome",
     "Scene",
     "Selector",
     "Simulator",

@@ -154,6 +154,13 @@ class Rollout(Frozen):
     instruction: str = ""
     cache_key: str | None = None
     cached: bool = False
+    campaign: str = Field(default="", description="The campaign that ran it (checked on resume).")
+    label: str = Field(default="", description="The evaluation label (``train-<commit12>``).")
+    tree: str = Field(default="", description="Git tree hash of the harness that ran.")
+    truncated: dict[str, int] = Field(
+        default_factory=dict,
+        description="What the control plane cut to stay within its output bounds "
+        "(for example ``{'timeline_events': 120, 'text_chars': 5000}``).")
 
 
 class Evaluation(Frozen):

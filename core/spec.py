@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -89,6 +89,33 @@ class GateSection(_Strict):
                               "to the optimizer for repair before it is rejected.")
     test_timeout_s: float = Field(300, gt=0, le=7200, description="Limit on the harness's tests.")
     run_tests: bool = Field(True, description="Run the harness's own tests in the gate.")
+    allow_root_files: list[str] = Field(
+        default_factory=list, description="Files at the harness root that change how pytest "
+        "collects (conftest.py, pytest.ini, tox.ini, setup.cfg, pyproject.toml) which a "
+        "challenger may add or change; by default the gate rejects them.")
+    max_file_kb: int = Field(1024, ge=1, le=1_048_576, description="Largest file a challenger's "
+                             "tree may hold, KiB.")
+    max_tree_mb: int = Field(64, ge=1, le=65_536, description="Largest total size of a "
+                             "challenger's tree, MiB.")
+
+
+class SandboxSection(_Strict):
+    """Where untrusted code (the harness, the task agent, the optimizer CLIs) runs."""
+
+    mode: Literal["bwrap", "off"] = Field(
+        "bwrap", description="`bwrap`: every piece of untrusted code runs in a bubblewrap sandbox "
+        "(Debian package `bubblewrap`); `off`: no sandbox, only for code you trust (hevo refuses "
+        "to run without one unless this says off).")
+    memory_mb: int = Field(4096, ge=64, le=1_048_576, description="Address-space limit of a "
+                           "sandboxed process, MiB.")
+    cpu_s: int = Field(3600, ge=1, le=604_800, description="CPU-seconds limit of a sandboxed "
+                       "process.")
+    file_mb: int = Field(256, ge=1, le=1_048_576, description="Largest file a sandboxed process "
+                         "may write, MiB.")
+    nproc: int = Field(256, ge=8, le=65_536, description="Processes and threads a sandboxed "
+                       "step may run at once.")
+    output_kb: int = Field(1024, ge=1, le=1_048_576, description="Console output kept from a "
+                           "sandboxed process, KiB (the rest is cut, and the cut recorded).")
 
 
 class ModelPrice(_Strict):
@@ -138,6 +165,7 @@ class CampaignSpec(_Strict):
     early_stop: bool = Field(True, description="Stop a challenger's evaluation once the "
                              "selector's decision to keep the champion can no longer change.")
     cache: CacheSection = CacheSection()
+    sandbox: SandboxSection = SandboxSection()
     protected_paths: list[str] = Field(default_factory=list, description="Globs the optimizer "
                                        "may not touch, relative to the harness repository.")
     results_dir: Path = Field(description="Where the run lives (relative to the spec).")
