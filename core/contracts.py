@@ -21,7 +21,7 @@ import abc
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict
 
@@ -300,6 +300,21 @@ class TaskAgent(Plugin):
     """The agent that operates the robot through the harness's tools."""
 
     kind = "agent"
+
+    #: ``"host"`` for an agent that calls a model API over the network (the CLI agents); the
+    #: default ``"none"`` gives its process no network at all
+    network: ClassVar[Literal["none", "host"]] = "none"
+
+    def sandbox_env(self) -> dict[str, str]:
+        """Environment variables the agent's process needs beyond hevo's minimal allowlist
+        (its own API key, say). Called in the scene worker before the agent's process starts;
+        nothing else of the environment reaches that process."""
+        return {}
+
+    def sandbox_paths(self) -> list[tuple[str, bool]]:
+        """Host paths the agent's process may see, each with whether it may write there (a CLI
+        binary's folder, a test's trace file). Default: none."""
+        return []
 
     @property
     def deterministic(self) -> bool:

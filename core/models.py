@@ -84,6 +84,9 @@ class ExitReason(StrEnum):
     agent_crash = "agent_crash"
     infra_error = "infra_error"
     agent_stopped = "agent_stopped"  # the agent exited without ending the episode
+    #: the harness's own process crashed, broke the protocol or ran past its limits: evidence
+    #: about the harness (a failure), unlike ``infra_error``
+    harness_error = "harness_error"
 
 
 class Usage(Frozen):

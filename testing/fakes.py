@@ -124,6 +124,10 @@ class FakeSimulator(Simulator):
 
     class Config(PluginConfig):
         open_delay_s: float = Field(0.0, ge=0, description="Sleep when opening a case.")
+        die_on: list[str] = Field(default_factory=list, description="Cases whose opening kills "
+                                  "the scene worker (an infrastructure failure).")
+        die_once_dir: str | None = Field(None, description="Die only on the first attempt "
+                                         "(marker files here).")
 
     config: Config
 
@@ -134,6 +138,13 @@ class FakeSimulator(Simulator):
     def open(self, case: Case) -> Scene:
         if self.config.open_delay_s:
             time.sleep(self.config.open_delay_s)
+        if case.key in self.config.die_on:
+            marker = Path(self.config.die_once_dir or "/nonexistent") / case.key.replace(":", "_")
+            if self.config.die_once_dir is None or not marker.exists():
+                if self.config.die_once_dir:
+                    marker.parent.mkdir(parents=True, exist_ok=True)
+                    marker.write_text("died")
+                os._exit(17)
         return FakeScene(case, self.TASKS)
 
 
@@ -236,7 +247,8 @@ class FakeAgent(TaskAgent):
         noise: float = Field(0.0, ge=0, le=1, description="Perception noise std (m).")
         hang_on: list[str] = Field(default_factory=list, description="Cases that hang.")
         crash_on: list[str] = Field(default_factory=list, description="Cases that raise.")
-        die_on: list[str] = Field(default_factory=list, description="Cases that kill the worker.")
+        die_on: list[str] = Field(default_factory=list, description="Cases whose agent process "
+                                  "dies (an agent crash).")
         die_once_dir: str | None = Field(None, description="Die only on the first attempt "
                                          "(marker files here).")
         delay_s: float = Field(0.0, ge=0, description="Sleep per tool call.")
@@ -249,6 +261,17 @@ class FakeAgent(TaskAgent):
     @property
     def deterministic(self) -> bool:
         return self.config.noise == 0
+
+    def sandbox_paths(self) -> list[tuple[str, bool]]:
+        # the test's trace file and markers live outside the agent's sandbox: let it write there
+        out = []
+        if self.config.trace_file:
+            out.append((str(Path(self.config.trace_file).resolve().parent), True))
+        if self.config.die_once_dir:
+            d = Path(self.config.die_once_dir).resolve()
+            d.mkdir(parents=True, exist_ok=True)
+            out.append((str(d), True))
+        return out
 
     def run(self, session: AgentSession) -> None:
         c = self.config

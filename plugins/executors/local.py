@@ -15,10 +15,9 @@ from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from multiprocessing.connection import Connection, wait
-from pathlib import Path
 from typing import Any
 
-from hevo.core import Executor, ExitReason, PluginConfig, Rollout, RolloutJob
+from hevo.core import Executor, ExitReason, PluginConfig, Rollout, RolloutJob, RolloutOutcome
 from pydantic import Field
 
 
@@ -47,8 +46,7 @@ def _worker_main(conn: Connection) -> None:
         if job is None:
             break
         conn.send("started")  # the rollout's clock starts now, not while the worker spawned
-        rollout = run_rollout(job)
-        conn.send(rollout.model_dump_json())
+        conn.send(run_rollout(job))  # a RolloutOutcome; the driver stores it
     world().close()
 
 
@@ -94,20 +92,21 @@ class LocalExecutor(Executor):
         slot.proc.join(5)
         slot.conn.close()
 
-    def run(self, jobs: Sequence[RolloutJob], on_done: Callable[[Rollout], None],
+    def run(self, jobs: Sequence[RolloutJob],
+            on_done: Callable[[RolloutJob, RolloutOutcome], None],
             should_stop: Callable[[], bool] | None = None,
-            should_drain: Callable[[], bool] | None = None) -> list[Rollout]:
+            should_drain: Callable[[], bool] | None = None) -> list[RolloutOutcome]:
         queue: deque[tuple[RolloutJob, int]] = deque((j, 1) for j in jobs)
-        results: list[Rollout] = []
+        results: list[RolloutOutcome] = []
         n = min(self.config.workers, len(jobs))
         while len(self._slots) < n:
             self._slots.append(self._spawn())
         busy: list[_Slot] = []
         idle = list(self._slots)
 
-        def finish(rollout: Rollout) -> None:
-            results.append(rollout)
-            on_done(rollout)
+        def finish(job: RolloutJob, outcome: RolloutOutcome) -> None:
+            results.append(outcome)
+            on_done(job, outcome)
 
         def fail(slot: _Slot, reason: ExitReason, error: str) -> None:
             assert slot.job is not None
@@ -118,11 +117,9 @@ class LocalExecutor(Executor):
             r = Rollout(case=job.case, harness_commit=job.harness_commit,
                         agent=job.components["agent"]["type"], success=False, exit_reason=reason,
                         error=error, attempts=slot.attempt,
-                        wall_s=round(time.monotonic() - slot.started, 3))
-            from hevo.core.rollout import write_record
-
-            write_record(Path(job.record_path), r)
-            finish(r)
+                        wall_s=round(time.monotonic() - slot.started, 3),
+                        campaign=job.campaign, label=job.label, tree=job.tree)
+            finish(job, RolloutOutcome(rollout=r))
 
         try:
             while queue or busy:
@@ -164,19 +161,18 @@ class LocalExecutor(Executor):
                             s.started = time.monotonic()
                             s.deadline = s.started + s.job.time_limit_s + self.config.grace_s
                             continue
-                        if msg is not None:
-                            r = Rollout.model_validate_json(msg)
+                        if isinstance(msg, RolloutOutcome):
                             busy.remove(s)
+                            r = msg.rollout
                             if (r.exit_reason == ExitReason.infra_error
                                     and s.attempt <= s.job.retries):
                                 queue.appendleft((s.job, s.attempt + 1))
                             else:
                                 if s.attempt > 1:
-                                    r = r.model_copy(update={"attempts": s.attempt})
-                                    from hevo.core.rollout import write_record
-
-                                    write_record(Path(s.job.record_path), r)
-                                finish(r)
+                                    msg = RolloutOutcome(
+                                        rollout=r.model_copy(update={"attempts": s.attempt}),
+                                        frames=msg.frames)
+                                finish(s.job, msg)
                             s.job = None
                             idle.append(s)
                             continue

@@ -34,7 +34,16 @@ from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
-from hevo.core import Executor, ExitReason, PluginConfig, PluginError, Rollout, RolloutJob, TimelineEvent
+from hevo.core import (
+    Executor,
+    ExitReason,
+    PluginConfig,
+    PluginError,
+    Rollout,
+    RolloutJob,
+    RolloutOutcome,
+    TimelineEvent,
+)
 from pydantic import Field
 
 #: environment variables the workers need to find the same plugins as the driver
@@ -163,33 +172,6 @@ def _watch_driver() -> Any:
 # --------------------------------------------------------------------------- on the worker
 
 
-def _worker_record_rel(job: RolloutJob) -> str:
-    rel = os.path.relpath(job.record_path, job.run_dir)
-    return rel if not rel.startswith("..") else os.path.join("rollouts", Path(job.record_path).name)
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-def _rollout_dir() -> Path:
-    """A fresh folder for one rollout on this node, named by the worker's PID; folders of
-    workers that died (a forced cancel skips the task's cleanup) are removed here."""
-    base = Path(tempfile.gettempdir()) / f"hevo-ray-{os.getuid()}" / "rollouts"
-    base.mkdir(parents=True, exist_ok=True)
-    for p in base.iterdir():
-        pid = p.name.split("-", 1)[0]
-        if pid.isdigit() and int(pid) != os.getpid() and not _pid_alive(int(pid)):
-            shutil.rmtree(p, ignore_errors=True)
-    return Path(tempfile.mkdtemp(dir=base, prefix=f"{os.getpid()}-"))
-
-
 def rollout_task(job: RolloutJob, harness: bytes, digest: str) -> Iterator[dict[str, Any]]:
     """The Ray task of one rollout (a generator: "started", then the result).
 
@@ -204,20 +186,8 @@ def rollout_task(job: RolloutJob, harness: bytes, digest: str) -> Iterator[dict[
     from hevo.core.rollout import run_rollout
 
     root = unpack_tree(harness, digest)
-    tmp = _rollout_dir()
-    try:
-        wjob = dataclasses.replace(job, harness_dir=str(root), run_dir=str(tmp),
-                                   record_path=str(tmp / _worker_record_rel(job)))
-        r = run_rollout(wjob)
-        frames = []
-        for rel in r.frames:
-            try:
-                frames.append((rel, (tmp / rel).read_bytes()))
-            except OSError:
-                pass
-        yield {"rollout": r.model_dump_json(), "frames": frames}
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+    # the worker writes nothing: the outcome (rollout + frame bytes) goes back to the driver
+    yield {"outcome": run_rollout(dataclasses.replace(job, harness_dir=str(root)))}
 
 
 def probe_task(components: dict[str, dict[str, Any]]) -> dict[str, Any]:
@@ -461,14 +431,14 @@ class RayExecutor(Executor):
         return got
 
     # ------------------------------------------------------------------ the loop
-    def run(self, jobs: Sequence[RolloutJob], on_done: Callable[[Rollout], None],
+    def run(self, jobs: Sequence[RolloutJob],
+            on_done: Callable[[RolloutJob, RolloutOutcome], None],
             should_stop: Callable[[], bool] | None = None,
-            should_drain: Callable[[], bool] | None = None) -> list[Rollout]:
-        results: list[Rollout] = []
+            should_drain: Callable[[], bool] | None = None) -> list[RolloutOutcome]:
+        results: list[RolloutOutcome] = []
         if not jobs:
             return results
         ray = self._connect()
-        from hevo.core.rollout import write_record
 
         limit = self._concurrency()
         self._probe(jobs[0].components)
@@ -478,9 +448,9 @@ class RayExecutor(Executor):
         notes: dict[str, list[str]] = {}
         flying: dict[Any, _Task] = {}
 
-        def finish(r: Rollout) -> None:
-            results.append(r)
-            on_done(r)
+        def finish(job: RolloutJob, outcome: RolloutOutcome) -> None:
+            results.append(outcome)
+            on_done(job, outcome)
 
         def retries(job: RolloutJob) -> int:
             return job.retries if retries_cap is None else retries_cap
@@ -499,19 +469,21 @@ class RayExecutor(Executor):
                         agent=t.job.components["agent"]["type"], success=False,
                         exit_reason=ExitReason.infra_error,
                         error="\n".join(notes.pop(t.job.record_path, [])),
-                        attempts=t.attempt, wall_s=round(time.monotonic() - t.submitted, 3))
-            write_record(Path(t.job.record_path), r)
-            finish(r)
+                        attempts=t.attempt, wall_s=round(time.monotonic() - t.submitted, 3),
+                        campaign=t.job.campaign, label=t.job.label, tree=t.job.tree)
+            finish(t.job, RolloutOutcome(rollout=r))
 
         def landed(t: _Task, msg: dict[str, Any]) -> None:
-            r = Rollout.model_validate_json(msg["rollout"])
+            outcome = msg["outcome"]
+            if not isinstance(outcome, RolloutOutcome):
+                lost(t, "the task returned no rollout")
+                return
+            r = outcome.rollout
             if r.exit_reason == ExitReason.infra_error and t.attempt <= retries(t.job):
                 first = (r.error or "").strip().splitlines()[:1]
                 lost(t, "rollout ended in infra_error: " + (first[0] if first else "?"))
                 return
-            r = self._land(t.job, r, msg.get("frames") or [], t.attempt,
-                           notes.pop(t.job.record_path, []))
-            finish(r)
+            finish(t.job, _with_notes(outcome, t.attempt, notes.pop(t.job.record_path, [])))
 
         try:
             while queue or flying:
@@ -568,9 +540,9 @@ class RayExecutor(Executor):
                                         f"cancelled after {t.job.time_limit_s:g} s "
                                         f"(+{self.config.grace_s:g} s grace): rollout time "
                                         f"limit; worker {t.where} killed"]),
-                                    wall_s=round(now - (t.started or t.submitted), 3))
-                        write_record(Path(t.job.record_path), r)
-                        finish(r)
+                                    wall_s=round(now - (t.started or t.submitted), 3),
+                                    campaign=t.job.campaign, label=t.job.label, tree=t.job.tree)
+                        finish(t.job, RolloutOutcome(rollout=r))
         except BaseException:
             for gen in flying:
                 try:
@@ -579,29 +551,6 @@ class RayExecutor(Executor):
                     pass
             raise
         return results
-
-    def _land(self, job: RolloutJob, r: Rollout, frames: list[tuple[str, bytes]], attempt: int,
-              notes: list[str]) -> Rollout:
-        """Write a worker's rollout on the driver: frames first, then the record (whose presence
-        means the rollout is done), with frame paths made relative to the driver's run_dir."""
-        from hevo.core.rollout import write_record
-
-        frames_dir = Path(job.record_path).with_suffix("")
-        ren: dict[str, str] = {}
-        for rel, data in frames:
-            dst = frames_dir / Path(rel).name
-            dst.parent.mkdir(parents=True, exist_ok=True)
-            dst.write_bytes(data)
-            ren[rel] = os.path.relpath(dst, job.run_dir)
-        timeline = tuple(e.model_copy(update={"images": tuple(ren.get(i, i) for i in e.images)})
-                         if e.images else e for e in r.timeline)
-        if notes:  # the lost attempts, recorded where the rollout's reader looks
-            timeline = tuple(TimelineEvent(t=0.0, kind="note", name="retry", text=n)
-                             for n in notes) + timeline
-        r = r.model_copy(update={"frames": tuple(ren.get(f, f) for f in r.frames),
-                                 "timeline": timeline, "attempts": attempt})
-        write_record(Path(job.record_path), r)
-        return r
 
     def close(self) -> None:
         """Called by the loop when the campaign ends: disconnect, and stop a local Ray we
@@ -619,6 +568,18 @@ class RayExecutor(Executor):
         self._probed.clear()
         self._remote = None
         self._task_env = None
+
+
+def _with_notes(outcome: RolloutOutcome, attempt: int, notes: list[str]) -> RolloutOutcome:
+    """The lost attempts, recorded where the rollout's reader looks (frame indices shift)."""
+    r = outcome.rollout
+    if not notes and attempt == 1:
+        return outcome
+    pre = tuple(TimelineEvent(t=0.0, kind="note", name="retry", text=n) for n in notes)
+    frames = tuple(dataclasses.replace(f, event=f.event + len(pre)) if f.event >= 0 else f
+                   for f in outcome.frames)
+    return RolloutOutcome(rollout=r.model_copy(update={"timeline": pre + r.timeline,
+                                                       "attempts": attempt}), frames=frames)
 
 
 def _describe(e: BaseException, t: _Task) -> str:
