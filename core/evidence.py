@@ -4,6 +4,10 @@ for agents to read (``cases/<task>__<seed>.md``), and an index (``README.md``).
 
 Signatures are derived from the control plane's own feedback events (``kind == "feedback"``),
 so they do not depend on what the harness chose to show the agent.
+
+Everything written here passes through :mod:`hevo.core.redact` (records are redacted when they
+are stored, but evidence may be built from older records, and the optimizer reads it), and only
+frames inside the run directory are linked.
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from .models import Evaluation, ExitReason, Rollout
+from .redact import Redactor, default
 
 #: signature -> what it means (shown in the index and used by optimizers)
 SIGNATURES: dict[str, str] = {
@@ -33,6 +38,7 @@ SIGNATURES: dict[str, str] = {
     "time_limit": "the episode hit the time limit",
     "agent_crash": "the task agent crashed",
     "infra_error": "the rollout failed for an infrastructure reason",
+    "harness_error": "the harness's process crashed, broke the protocol or ran past its limits",
     "agent_stopped": "the agent stopped without ending the episode",
 }
 
@@ -115,8 +121,15 @@ def case_markdown(r: Rollout, sigs: list[str], frames: list[str]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def build_evidence(evaluation: Evaluation, run_dir: Path, out: Path) -> dict[str, Any]:
-    """Write the manifest for ``evaluation`` under ``out`` and return it."""
+def build_evidence(evaluation: Evaluation, run_dir: Path, out: Path,
+                   redactor: Redactor | None = None) -> dict[str, Any]:
+    """Write the manifest for ``evaluation`` under ``out`` and return it (redacted, as written).
+
+    Args:
+        redactor: default: the process's (:func:`hevo.core.redact.default`).
+    """
+    red = redactor or default()
+    root = Path(os.path.abspath(run_dir))
     if out.exists():
         shutil.rmtree(out)
     (out / "cases").mkdir(parents=True)
@@ -127,7 +140,9 @@ def build_evidence(evaluation: Evaluation, run_dir: Path, out: Path) -> dict[str
         counts.update(s for s in sigs if s != "success")
         linked = []
         for f in r.frames:
-            src = run_dir / f
+            src = Path(os.path.abspath(run_dir / f))
+            if root not in src.parents or src.is_symlink():  # a record names only its own frames
+                continue
             dst = out / "frames" / r.case.slug / src.name
             dst.parent.mkdir(parents=True, exist_ok=True)
             try:
@@ -138,7 +153,7 @@ def build_evidence(evaluation: Evaluation, run_dir: Path, out: Path) -> dict[str
                 except OSError:
                     continue
             linked.append(os.path.relpath(dst, out / "cases"))
-        (out / "cases" / f"{r.case.slug}.md").write_text(case_markdown(r, sigs, linked))
+        (out / "cases" / f"{r.case.slug}.md").write_text(red.text(case_markdown(r, sigs, linked)))
         cases.append({
             "case": r.case.key, "task": r.case.task, "seed": r.case.seed,
             "success": r.success, "exit_reason": r.exit_reason.value, "signatures": sigs,
@@ -157,6 +172,7 @@ def build_evidence(evaluation: Evaluation, run_dir: Path, out: Path) -> dict[str
         "signature_meanings": {k: SIGNATURES[k] for k in counts if k in SIGNATURES},
         "cases": cases,
     }
+    manifest = red.json(manifest)
     (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
     idx = [
         f"# Evidence: harness `{evaluation.harness_commit[:12]}` on {evaluation.n} cases",
@@ -169,5 +185,5 @@ def build_evidence(evaluation: Evaluation, run_dir: Path, out: Path) -> dict[str
     idx += [f"| [{c['case']}]({c['page']}) | {'ok' if c['success'] else 'fail'} | "
             f"{c['exit_reason']} | {', '.join(c['signatures'])} | {c['tool_calls']} |"
             for c in cases]
-    (out / "README.md").write_text("\n".join(idx) + "\n")
+    (out / "README.md").write_text(red.text("\n".join(idx) + "\n"))
     return manifest

@@ -2,28 +2,44 @@
 
 Each journal record is one JSON line written with a single ``write`` on an ``O_APPEND`` file
 and fsynced. On open, a torn last line (a crash mid-write) is cut off, so the journal is always
-a sequence of whole records.
+a sequence of whole records. Every record passes through :func:`hevo.core.redact.redact_json`
+before it is written: no secret reaches the journal, whoever supplies the text (a gate reason, an
+optimizer's summary, a harness's error).
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from .redact import redact_json
+
 
 def atomic_write(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` so a reader sees the old file or the whole new one."""
+    atomic_write_bytes(path, text.encode())
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` so a reader sees the old file or the whole new one."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
 
 
 class Journal:
@@ -67,7 +83,10 @@ class Journal:
                     yield json.loads(line)
 
     def append(self, event: str, **fields: Any) -> dict[str, Any]:
-        rec = {"seq": len(self.records), "t": round(time.time(), 3), "event": event, **fields}
+        """Write one record and return it as written: secrets redacted, and values that are
+        not JSON types (paths) as strings, just as a reload reads them."""
+        rec = {"seq": len(self.records), "t": round(time.time(), 3), "event": event,
+               **redact_json(fields)}
         line = (json.dumps(rec, default=str, separators=(",", ":")) + "\n").encode()
         n = os.write(self._fd, line)
         if n != len(line):  # pragma: no cover - a full disk
