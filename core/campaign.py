@@ -7,10 +7,10 @@ its own record, so running the same spec again continues exactly where the last 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import fcntl
 import hashlib
 import json
-import os
 import shutil
 import time
 from collections import defaultdict
@@ -19,11 +19,20 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
-from .contracts import Executor, Optimizer, ProposalRequest, RolloutJob, Selector, TaskAgent
-from .errors import BudgetExceeded, GateError, HarnessError, ResumeError
+from . import records
+from .contracts import (
+    Executor,
+    Optimizer,
+    ProposalRequest,
+    RolloutJob,
+    RolloutOutcome,
+    Selector,
+    TaskAgent,
+)
+from .errors import BudgetExceeded, HarnessError, ResumeError
 from .evidence import build_evidence
 from .gate import check as gate_check
-from .harness import HarnessRepo, init_harness
+from .harness import HarnessRepo, Workspace, init_harness, remove_tree
 from .journal import Journal, atomic_write
 from .models import (
     Case,
@@ -37,7 +46,6 @@ from .models import (
     Usage,
 )
 from .plugins import Registry, registry
-from .rollout import read_record
 from .spec import CampaignSpec, dump_resolved
 
 #: spec fields that may change between runs of one campaign
@@ -73,6 +81,13 @@ class NullReporter:
 def stable_seed(*parts: object) -> int:
     h = hashlib.sha256("\x1f".join(str(p) for p in parts).encode()).digest()
     return int.from_bytes(h[:4], "big")
+
+
+def rollout_seed(spec_seed: int, case_set: str, tree: str, case: Case) -> int:
+    """The one seeding rule of a rollout's noise (``hevo run``, ``hevo eval`` and ``hevo try``):
+    by the harness's content (its tree), not its commit id, so the same harness on the same
+    case draws the same noise in any campaign and any command."""
+    return stable_seed(spec_seed, case_set, tree, case.key)
 
 
 @dataclass
@@ -156,15 +171,17 @@ class Campaign:
             plugin.preflight()
 
     # ------------------------------------------------------------------ evaluation
-    def _worktree(self, sha: str) -> Path:
-        wt = self.dir / "worktrees" / sha[:12]
-        if wt.exists():
-            try:
-                if self.repo.head_of(wt) == sha and not self.repo.is_dirty(wt):
-                    return wt
-            except HarnessError:
-                pass
-        return self.repo.add_worktree(wt, sha)
+    def _export(self, sha: str) -> Path:
+        """The commit's tree, exported read-only under ``trees/<tree>``: what rollouts run, by
+        tree hash, never a worktree the optimizer could still change."""
+        from .harness import export_tree
+
+        exported = export_tree(self.repo, sha, self.dir / "trees", self.spec.gate)
+        self._trees[sha] = exported.tree
+        return exported.path
+
+    def _record(self, label: str, c: Case) -> Path:
+        return records.record_path(self.dir, label, c)
 
     def evaluate(self, sha: str, cases: CaseSet, label: str,
                  against: Evaluation | None = None) -> Evaluation:
@@ -176,11 +193,12 @@ class Campaign:
         """
         if label in self._evals:
             return self._evals[label]
-        rdir = self.dir / "rollouts" / label
+        tree = self._tree(sha)
         done: dict[str, Rollout] = {}
         for c in cases.cases:
-            r = read_record(rdir / f"{c.slug}.json")
-            if r is not None and r.harness_commit == sha:
+            r = records.load_record(self._record(label, c), campaign=self.spec.name, label=label,
+                                    case=c, tree=tree, commit=sha)
+            if r is not None:
                 done[c.key] = r
         logged = {(e["label"], e["case"]) for e in self.journal.events("rollout")}
         finished = self.journal_last("evaluation_finished", label=label)
@@ -192,8 +210,11 @@ class Campaign:
                 self._log_rollout(label, r)
         todo = [c for c in cases.cases if c.key not in done] if finished is None else []
         self.reporter.evaluation_started(label, len(cases), len(done))
-        todo = self._from_cache(sha, label, todo, done)
         early = against is not None and self.spec.early_stop
+        tree_dir: Path | None = None
+        if todo:
+            tree_dir = self._export(sha)
+            todo = self._from_cache(sha, tree_dir, label, todo, done)
 
         def settled() -> bool:
             if not early or against is None:
@@ -215,10 +236,11 @@ class Campaign:
             todo.sort(key=lambda c: c.key in ok)
         if todo and not settled():
             self._check_budget()
-            wt = self._worktree(sha)
-            jobs = [self._job(c, sha, wt, label) for c in todo]
+            assert tree_dir is not None
+            jobs = [self._job(c, sha, tree_dir, label) for c in todo]
 
-            def on_done(r: Rollout) -> None:
+            def on_done(job: RolloutJob, outcome: RolloutOutcome) -> None:
+                r = records.store_outcome(self.dir, job, outcome)
                 done[r.case.key] = r
                 self._log_rollout(label, r)
                 self._store_cache(r)
@@ -255,60 +277,37 @@ class Campaign:
     def _cache_key(self, sha: str, case: Case) -> str | None:
         if not self.spec.cache.enabled or not self.agent_probe.deterministic:
             return None
-        payload = {"tree": self._tree(sha), "case": case.key,
-                   "components": self._components(),
-                   "time_limit_s": self.spec.rollout.time_limit_s,
-                   "max_turns": self.spec.rollout.max_turns,
-                   "max_frames": self.spec.rollout.max_frames}
-        return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()
-                              ).hexdigest()
+        return records.cache_key(tree=self._tree(sha), case=case,
+                                 components=self._components(),
+                                 time_limit_s=self.spec.rollout.time_limit_s,
+                                 max_turns=self.spec.rollout.max_turns,
+                                 max_frames=self.spec.rollout.max_frames)
 
-    def _from_cache(self, sha: str, label: str, todo: list[Case],
+    def _from_cache(self, sha: str, tree_dir: Path, label: str, todo: list[Case],
                     done: dict[str, Rollout]) -> list[Case]:
         left = []
         for c in todo:
             key = self._cache_key(sha, c)
-            entry = self._cache_dir() / f"{key}.json" if key else None
-            hit = read_record(entry) if entry is not None and entry.is_file() else None
-            if hit is None or key is None:
+            hit = (records.load_cached(self._cache_dir(), key, tree=self._tree(sha), case=c)
+                   if key else None)
+            if hit is None:
                 left.append(c)
                 continue
-            record = self.dir / "rollouts" / label / f"{c.slug}.json"
-            frames = []
-            for f in hit.frames:
-                src = self._cache_dir() / key / Path(f).name
-                dst = record.with_suffix("") / Path(f).name
-                dst.parent.mkdir(parents=True, exist_ok=True)
-                with contextlib.suppress(OSError):
-                    shutil.copyfile(src, dst)
-                frames.append(os.path.relpath(dst, self.dir))
-            ren = dict(zip(hit.frames, frames, strict=True))
-            timeline = tuple(e.model_copy(update={"images": tuple(ren.get(i, i) for i in e.images)})
-                             if e.images else e for e in hit.timeline)
-            r = hit.model_copy(update={"harness_commit": sha, "cached": True, "cache_key": key,
-                                       "frames": tuple(frames), "timeline": timeline})
-            from .rollout import write_record
-
-            write_record(record, r)
+            # the entry is this tree's rollout of this case (load_cached checked); it is
+            # recorded under this campaign's commit of the same tree
+            hit = dataclasses.replace(hit, rollout=hit.rollout.model_copy(
+                update={"harness_commit": sha}))
+            r = records.store_outcome(self.dir, self._job(c, sha, tree_dir, label), hit,
+                                      cache_key=key)
             done[c.key] = r
             self._log_rollout(label, r)
             self.reporter.rollout_finished(label, r)
         return left
 
     def _store_cache(self, r: Rollout) -> None:
-        from .models import ExitReason
-
         key = self._cache_key(r.harness_commit, r.case)
-        if key is None or r.exit_reason in (ExitReason.infra_error, ExitReason.time_limit):
-            return
-        cdir = self._cache_dir()
-        for f in r.frames:
-            dst = cdir / key / Path(f).name
-            dst.parent.mkdir(parents=True, exist_ok=True)
-            with contextlib.suppress(OSError):
-                shutil.copyfile(self.dir / f, dst)
-        atomic_write(cdir / f"{key}.json", r.model_copy(update={"cache_key": key})
-                     .model_dump_json())
+        if key is not None:
+            records.store_cached(self._cache_dir(), key, self.dir, r)
 
     def _log_rollout(self, label: str, r: Rollout) -> None:
         self.journal.append("rollout", label=label, case=r.case.key, success=r.success,
@@ -317,15 +316,16 @@ class Campaign:
                             wall_s=r.wall_s, cost_usd=round(self.spec.cost(r.usage, "agent"), 6),
                             tokens=r.usage.total_tokens)
 
-    def _job(self, c: Case, sha: str, wt: Path, label: str) -> RolloutJob:
-        rdir = self.dir / "rollouts" / label
+    def _job(self, c: Case, sha: str, tree_dir: Path, label: str) -> RolloutJob:
         return RolloutJob(
-            case=c, harness_commit=sha, harness_dir=str(wt), run_dir=str(self.dir),
-            record_path=str(rdir / f"{c.slug}.json"), components=self._components(),
+            case=c, harness_commit=sha, harness_dir=str(tree_dir), run_dir=str(self.dir),
+            record_path=str(self._record(label, c)), components=self._components(),
             time_limit_s=self.spec.rollout.time_limit_s, max_turns=self.spec.rollout.max_turns,
-            seed=stable_seed(self.spec.seed, label.split("-")[0], self._tree(sha), c.key),
+            seed=rollout_seed(self.spec.seed, label.split("-")[0], self._tree(sha), c),
             label=label,
             max_frames=self.spec.rollout.max_frames, retries=self.spec.rollout.retries,
+            tree=self._tree(sha), campaign=self.spec.name,
+            sandbox=self.spec.sandbox.model_dump(mode="json"),
         )
 
     def _tree(self, sha: str) -> str:
@@ -381,9 +381,7 @@ class Campaign:
                 return CampaignResult(champion=self._champion, baseline=self._baseline,
                                       rounds=self._rounds, stopped=str(e))
             finally:
-                close = getattr(self.executor, "close", None)
-                if close:
-                    close()
+                self.executor.close()
                 self.journal.close()
 
     def _run(self) -> CampaignResult:
@@ -469,63 +467,69 @@ class Campaign:
         gate: GateResult | None = GateResult.model_validate(passed["result"]) if passed else None
         attempts = len(gates)
         if passed is None:
-            wt = self.dir / "worktrees" / f"challenger-r{t:03d}"
             start = champion
             repair: tuple[str, ...] = ()
             if gates:  # resume a repair: the failed commit is kept under refs/hevo/.../attempts
                 last = gates[-1]
                 start = last.get("commit") or champion
                 repair = tuple(last["reasons"])
-            self.repo.add_worktree(wt, start)
+            # a clone of the optimizer's own: nothing it writes reaches the real repository
+            ws = Workspace.create(self.repo, champion, self.dir / "workspaces" / f"r{t:03d}",
+                                  start=start)
             max_attempts = 1 + spec.gate.repair_tries
-            while attempts < max_attempts:
-                attempts += 1
-                request = ProposalRequest(
-                    round=t, attempt=attempts, worktree=wt, champion=champion,
-                    evidence_dir=evidence_dir, rejected=self._rejected_log(),
-                    protected_paths=tuple(spec.protected_paths),
-                    seed=stable_seed(spec.seed, "optimizer", t, attempts), repair=repair,
-                    transcript_dir=rdir / "optimizer",
-                )
-                self.reporter.message(f"round {t}: optimizer {spec.optimizer.type} proposing "
-                                      f"(attempt {attempts}/{max_attempts})")
-                t_prop = time.monotonic()
-                try:
-                    proposal = self.optimizer.propose(request)
-                    p_usage, p_msg, p_err = proposal.usage, proposal.message, None
-                except (GateError, Exception) as e:  # an optimizer crash is a failed attempt
-                    p_usage, p_msg, p_err = Usage(), "", f"{type(e).__name__}: {e}"
-                self._timing["propose_s"] += time.monotonic() - t_prop
-                usage = usage + p_usage
-                head = self.repo.head_of(wt)
-                self.journal.append("proposal", round=t, attempt=attempts,
-                                    commit=head if head != champion else None,
-                                    message=p_msg[:4000], usage=p_usage.model_dump(), error=p_err,
-                                    cost_usd=round(spec.cost(p_usage, "optimizer"), 6))
-                if p_err:
-                    result = GateResult(passed=False, failures=("no_commit",),
-                                        reasons=(f"the optimizer failed: {p_err}",))
-                else:
-                    result = gate_check(self.repo, champion, wt, tuple(spec.protected_paths),
-                                        run_tests=spec.gate.run_tests,
-                                        test_timeout_s=spec.gate.test_timeout_s)
-                    self._timing["gate_s"] += result.wall_s
-                commit = head if head != champion else None
-                subj = self.repo.subject(commit) if commit else ""
-                if commit:
-                    self.repo.set_ref(self.repo.ref("attempts", f"r{t:03d}-a{attempts}"), commit)
-                self.journal.append("gate", round=t, attempt=attempts, commit=commit,
-                                    passed=result.passed, failures=list(result.failures),
-                                    reasons=list(result.reasons), summary=subj,
-                                    result=result.model_dump(mode="json"))
-                gate = result
-                if result.passed:
-                    challenger, summary = commit, subj
-                    break
-                self.reporter.message(f"round {t}: gate rejected attempt {attempts}: "
-                                      + "; ".join(result.reasons)[:300])
-                repair = result.reasons
-            self.repo.remove_worktree(wt)
+            try:
+                while attempts < max_attempts:
+                    attempts += 1
+                    request = ProposalRequest(
+                        round=t, attempt=attempts, worktree=ws.path, champion=champion,
+                        evidence_dir=evidence_dir, rejected=self._rejected_log(),
+                        protected_paths=tuple(spec.protected_paths),
+                        seed=stable_seed(spec.seed, "optimizer", t, attempts), repair=repair,
+                        transcript_dir=rdir / "optimizer",
+                    )
+                    self.reporter.message(f"round {t}: optimizer {spec.optimizer.type} "
+                                          f"proposing (attempt {attempts}/{max_attempts})")
+                    t_prop = time.monotonic()
+                    try:
+                        proposal = self.optimizer.propose(request)
+                        p_usage, p_msg, p_err = proposal.usage, proposal.message, None
+                    except Exception as e:  # an optimizer crash is a failed attempt
+                        p_usage, p_msg, p_err = Usage(), "", f"{type(e).__name__}: {e}"
+                    self._timing["propose_s"] += time.monotonic() - t_prop
+                    usage = usage + p_usage
+                    try:
+                        head = ws.head()
+                    except HarnessError as e:
+                        head, p_err = champion, p_err or f"the workspace is unusable: {e}"
+                    self.journal.append("proposal", round=t, attempt=attempts,
+                                        commit=head if head != champion else None,
+                                        message=p_msg[:4000], usage=p_usage.model_dump(),
+                                        error=p_err,
+                                        cost_usd=round(spec.cost(p_usage, "optimizer"), 6))
+                    if p_err:
+                        result = GateResult(passed=False, failures=("no_commit",),
+                                            reasons=(f"the optimizer failed: {p_err}",))
+                    else:
+                        result = self._gate(champion, head, ws)
+                        self._timing["gate_s"] += result.wall_s
+                    commit = head if head != champion else None
+                    subj = self.repo.subject(commit) if commit else ""
+                    if commit:
+                        self.repo.set_ref(self.repo.ref("attempts", f"r{t:03d}-a{attempts}"),
+                                          commit)
+                    self.journal.append("gate", round=t, attempt=attempts, commit=commit,
+                                        passed=result.passed, failures=list(result.failures),
+                                        reasons=list(result.reasons), summary=subj,
+                                        result=result.model_dump(mode="json"))
+                    gate = result
+                    if result.passed:
+                        challenger, summary = commit, subj
+                        break
+                    self.reporter.message(f"round {t}: gate rejected attempt {attempts}: "
+                                          + "; ".join(result.reasons)[:300])
+                    repair = result.reasons
+            finally:
+                ws.close()
 
         assert gate is not None
         if challenger is None:
@@ -560,6 +564,13 @@ class Campaign:
         self.journal.append("round", round=rnd.model_dump(mode="json"),
                             timings=self._timings(t_round))
         return rnd, (ch_eval if decision.promote else champ_eval)
+
+    def _gate(self, champion: str, head: str, ws: Workspace) -> GateResult:
+        """The gate on the commit ``head`` (its exported tree, by hash; never the workspace)."""
+        spec = self.spec
+        return gate_check(self.repo, champion, head, tuple(spec.protected_paths),
+                          gate_cfg=spec.gate, sandbox=spec.sandbox.model_dump(mode="json"),
+                          exports_root=self.dir / "trees", uncommitted=ws.uncommitted())
 
     def _timings(self, t_round: float) -> dict[str, float]:
         """Where the round's wall time went; ``control_s`` is hevo's own share (everything but
@@ -605,11 +616,13 @@ class Campaign:
         return out
 
     def _cleanup_worktrees(self) -> None:
-        wdir = self.dir / "worktrees"
-        if wdir.exists():
-            for wt in wdir.iterdir():
-                self.repo.remove_worktree(wt)
-            shutil.rmtree(wdir, ignore_errors=True)
+        """Workspaces go when the campaign finishes; exported trees stay (what was evaluated)."""
+        for name in ("workspaces", "worktrees"):
+            wdir = self.dir / name
+            if wdir.exists():
+                for ws in wdir.iterdir():
+                    remove_tree(ws)
+                shutil.rmtree(wdir, ignore_errors=True)
 
 
 def _complete(partial: Evaluation, cases: CaseSet, sha: str) -> Evaluation:

@@ -56,6 +56,16 @@ class Plugin(abc.ABC):  # noqa: B024 - each kind's base declares the abstract me
         a :class:`~hevo.core.HevoError` saying how to fix it. Called by ``hevo run`` before any
         rollout runs."""
 
+    def close(self) -> None:  # noqa: B027 - optional hook
+        """Release what the plugin holds (a cluster connection, a browser, warm environments).
+        Called once by whoever built it, when done with it; safe to call twice."""
+
+    def __enter__(self) -> Plugin:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
 
 # --------------------------------------------------------------------------- world
 

@@ -27,7 +27,6 @@ from .contracts import Executor, RolloutJob
 from .errors import HarnessError, HevoError, SpecError, unknown_name
 from .models import Case, CaseSet, Evaluation, Rollout, Usage
 from .plugins import KIND_LABEL, Registry, registry
-from .rollout import read_record
 from .spec import CampaignSpec, load_spec, pydantic_problems
 
 
@@ -227,7 +226,7 @@ def evaluate_grid(spec_path: Path, harness_refs: Sequence[str] | None = None,
         reporter: optional object with ``message(str)`` and ``rollout_finished(label, r)``.
         labels: row labels for the harnesses (default: the refs as given).
     """
-    from .campaign import stable_seed
+    from .campaign import rollout_seed
     from .harness import HarnessRepo
 
     reg = reg or registry()
@@ -255,12 +254,19 @@ def evaluate_grid(spec_path: Path, harness_refs: Sequence[str] | None = None,
     say = getattr(reporter, "message", None)
 
     # ---- jobs: every (harness, agent, case) without a finished record
-    worktrees: dict[str, Path] = {}
+    from . import records
+    from .harness import export_tree
+
+    trees: dict[str, Path] = {}
+    tree_of: dict[str, str] = {}
     jobs: list[RolloutJob] = []
     cell_dirs: dict[tuple[str, str], Path] = {}
+    cell_of_job: dict[str, tuple[str, str]] = {}
     done: dict[tuple[str, str], dict[str, Rollout]] = {}
     comps = {k: spec.section(k) for k in ("simulator", "interface")}
     for hlabel, sha in harnesses:
+        if sha not in tree_of:
+            tree_of[sha] = repo.tree(sha)
         for a in choices:
             key = hashlib.sha256(json.dumps([sha, a.section, comps, spec.rollout.model_dump()],
                                             sort_keys=True, default=str).encode()).hexdigest()
@@ -270,24 +276,31 @@ def evaluate_grid(spec_path: Path, harness_refs: Sequence[str] | None = None,
             (cdir / "cell.json").write_text(json.dumps(
                 {"harness": hlabel, "commit": sha, "agent": a.label, "section": a.section,
                  "case_set": caseset.name}, indent=1, default=str))
+            label = f"{hlabel}/{a.label}"
             got: dict[str, Rollout] = {}
             for c in caseset.cases:
-                r = read_record(cdir / f"{c.slug}.json")
-                if r is not None and r.harness_commit == sha:
+                r = records.load_record(cdir / f"{c.slug}.json", campaign=spec.name, label=label,
+                                        case=c, tree=tree_of[sha], commit=sha)
+                if r is not None:
                     got[c.key] = r
             done[(hlabel, a.label)] = got
             todo = [c for c in caseset.cases if c.key not in got]
-            if todo and sha not in worktrees:
-                worktrees[sha] = repo.add_worktree(out / "worktrees" / sha[:12], sha)
+            if todo and sha not in trees:
+                trees[sha] = export_tree(repo, sha, out / "trees", spec.gate).path
             for c in todo:
+                record = cdir / f"{c.slug}.json"
+                cell_of_job[str(record)] = (hlabel, a.label)
                 jobs.append(RolloutJob(
-                    case=c, harness_commit=sha, harness_dir=str(worktrees[sha]),
-                    run_dir=str(out), record_path=str(cdir / f"{c.slug}.json"),
+                    case=c, harness_commit=sha, harness_dir=str(trees[sha]),
+                    run_dir=str(out), record_path=str(record),
                     components={**comps, "agent": a.section},
                     time_limit_s=spec.rollout.time_limit_s, max_turns=spec.rollout.max_turns,
-                    seed=stable_seed(spec.seed, "eval", sha, a.label, c.key),
-                    label=f"{hlabel}/{a.label}", max_frames=spec.rollout.max_frames,
-                    retries=spec.rollout.retries))
+                    # the campaign's seeding rule: the same harness, agent and case draw the same
+                    # noise under `hevo run` and `hevo eval`
+                    seed=rollout_seed(spec.seed, caseset.name, tree_of[sha], c),
+                    label=label, max_frames=spec.rollout.max_frames,
+                    retries=spec.rollout.retries, tree=tree_of[sha], campaign=spec.name,
+                    sandbox=spec.sandbox.model_dump(mode="json")))
     reused = sum(len(v) for v in done.values())
     if say:
         say(f"hevo eval: {len(harnesses)} harness(es) x {len(choices)} agent(s) on "
@@ -297,25 +310,15 @@ def evaluate_grid(spec_path: Path, harness_refs: Sequence[str] | None = None,
     stopped: str | None = None
     spent = [0.0]
     models = {a.label: a.model for a in choices}
-    types = {a.label: str(a.section["type"]) for a in choices}
-    commits = dict(harnesses)
 
-    def cell_of(r: Rollout) -> tuple[str, str] | None:
-        cands = [k for k in cell_dirs if commits[k[0]] == r.harness_commit
-                 and types[k[1]] == r.agent and r.case.key not in done[k]]
-        if len(cands) > 1:  # same commit and agent type in two cells: the record tells
-            cands = [k for k in cands
-                     if read_record(cell_dirs[k] / f"{r.case.slug}.json") == r] or cands[:1]
-        return cands[0] if cands else None
-
-    def on_done(r: Rollout) -> None:
-        key = cell_of(r)
-        if key is not None:
-            done[key][r.case.key] = r
-            spent[0] += _price_cost(spec, r.usage, models.get(key[1]))
+    def on_done(job: RolloutJob, outcome: Any) -> None:
+        key = cell_of_job[job.record_path]  # the job says which cell; nothing is guessed
+        r = records.store_outcome(out, job, outcome)
+        done[key][r.case.key] = r
+        spent[0] += _price_cost(spec, r.usage, models.get(key[1]))
         rl = getattr(reporter, "rollout_finished", None)
         if rl:
-            rl(f"{key[0]}/{key[1]}" if key else "eval", r)
+            rl(f"{key[0]}/{key[1]}", r)
 
     def over_budget() -> bool:
         nonlocal stopped
@@ -331,19 +334,7 @@ def evaluate_grid(spec_path: Path, harness_refs: Sequence[str] | None = None,
         try:
             executor.run(jobs, on_done, should_drain=over_budget)
         finally:
-            close = getattr(executor, "close", None)
-            if close:
-                close()
-            for wt in worktrees.values():
-                repo.remove_worktree(wt)
-    # records the executor wrote that on_done could not place (e.g. after a crash)
-    for (hlabel, alabel), cdir in cell_dirs.items():
-        sha = dict(harnesses)[hlabel]
-        for c in caseset.cases:
-            if c.key not in done[(hlabel, alabel)]:
-                r = read_record(cdir / f"{c.slug}.json")
-                if r is not None and r.harness_commit == sha:
-                    done[(hlabel, alabel)][c.key] = r
+            executor.close()
 
     # ---- the grid
     cells: list[Cell] = []

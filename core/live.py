@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shutil
 import tempfile
 import threading
 import time
@@ -188,28 +189,6 @@ def live_session(on_view: Callable[[LiveView], None], d: Path | None = None
 # --------------------------------------------------------------------------- hevo try
 
 
-def _export_harness(repo: Path, ref: str, dest: Path) -> str:
-    """The harness tree at ``ref`` of ``repo``, exported to ``dest`` (the repository and its
-    checkout are left alone); returns the commit."""
-    import tarfile
-
-    from .errors import HarnessError
-    from .harness import git
-
-    sha = git(repo, "rev-parse", "--verify", "--quiet", f"{ref}^{{commit}}", check=False)
-    if not sha:
-        raise HarnessError(f"harness ref {ref!r} is not a commit in {repo}; fix: name a branch, "
-                           "tag or commit of the harness repository, or a harness folder")
-    sha = sha.strip()
-    dest.mkdir(parents=True, exist_ok=True)
-    archive = dest.parent / f".{dest.name}.tar"
-    git(repo, "archive", "--format=tar", "-o", str(archive), sha)
-    with tarfile.open(archive) as tf:
-        tf.extractall(dest, filter="data")
-    archive.unlink()
-    return sha
-
-
 def try_out_dir(results_dir: Path, case: Case) -> Path:
     """Where ``hevo try`` keeps a rollout by default: ``<results_dir>/try/<case>-<time>``."""
     return Path(results_dir) / "try" / f"{case.slug}-{time.strftime('%Y%m%d-%H%M%S')}"
@@ -235,7 +214,8 @@ def try_case(spec_path: Path, case: str | Case, harness_ref: str | None = None,
             waits for Enter there, so a person can look at the final scene).
 
     Returns:
-        The rollout (also written to ``out_dir/rollout.json``).
+        The rollout (also written to ``out_dir/rollouts/try/<case>.json``, frames beside it;
+        the exported harness under ``out_dir/trees/``).
     """
     from .errors import HevoError, SpecError
     from .harness import init_harness
@@ -259,10 +239,22 @@ def try_case(spec_path: Path, case: str | Case, harness_ref: str | None = None,
 
         raise SpecError([f"--case: {unknown_name('task', c.task, tasks)}"], str(spec_path))
 
-    out = Path(out_dir) if out_dir is not None else try_out_dir(spec.results_dir, c)
+    out = (Path(out_dir) if out_dir is not None else try_out_dir(spec.results_dir, c)).resolve()
     out.mkdir(parents=True, exist_ok=True)
+    from . import records
+    from .campaign import rollout_seed
+    from .contracts import RolloutJob
+    from .harness import HarnessRepo, export_tree
+
     if harness_ref is not None and Path(harness_ref).is_dir():
-        harness_dir, sha = Path(harness_ref).resolve(), f"folder:{Path(harness_ref).resolve()}"
+        # a plain folder becomes a one-commit repository first, so it is checked and exported
+        # exactly as a commit is
+        folder = Path(harness_ref).resolve()
+        frepo = out / "folder-repo"
+        if frepo.exists():
+            shutil.rmtree(frepo)
+        sha = init_harness(frepo, str(folder))
+        exported = export_tree(HarnessRepo(frepo, spec.name), sha, out / "trees", spec.gate)
     else:
         repo = spec.harness.repo
         if not repo.exists():
@@ -270,25 +262,32 @@ def try_case(spec_path: Path, case: str | Case, harness_ref: str | None = None,
                 raise HevoError(f"harness repository {repo} does not exist; fix: `hevo init "
                                 f"{repo}` or set harness.init_from")
             init_harness(repo, spec.harness.init_from)
-        harness_dir = out / "harness"
-        sha = _export_harness(repo, harness_ref or spec.harness.ref, harness_dir)
-
-    from .campaign import stable_seed
-    from .contracts import RolloutJob
+        hrepo = HarnessRepo(repo, spec.name)
+        ref = harness_ref or spec.harness.ref
+        found = hrepo.try_resolve(ref)
+        if found is None:
+            raise HevoError(f"harness ref {ref!r} is not a commit in {repo}; fix: name a branch, "
+                            "tag or commit of the harness repository, or a harness folder")
+        sha = found
+        exported = export_tree(hrepo, sha, out / "trees", spec.gate)
+    harness_dir = exported.path
 
     components = {k: spec.section(k) for k in ("simulator", "interface", "agent")}
+    case_set = (spec.heldout_set() if spec.heldout_set() is not None
+                and c in spec.heldout_set().cases else spec.train_set())  # type: ignore[union-attr]
     job = RolloutJob(
         case=c, harness_commit=sha, harness_dir=str(harness_dir), run_dir=str(out),
-        record_path=str(out / "rollout.json"), components=components,
+        record_path=str(records.record_path(out, "try", c)), components=components,
         time_limit_s=spec.rollout.time_limit_s, max_turns=spec.rollout.max_turns,
-        seed=stable_seed(spec.seed, "try", c.key), label="try", max_frames=max_frames,
-        retries=0,
+        seed=rollout_seed(spec.seed, case_set.name, exported.tree, c), label="try",
+        max_frames=max_frames, retries=0, tree=exported.tree, campaign=spec.name,
+        sandbox=spec.sandbox.model_dump(mode="json"),
     )
     unsubscribe = subscribe(on_view) if on_view is not None else None
     world = RolloutWorld()
     try:
         set_context(case=c.key, label="try")
-        rollout = run_rollout(job, world)
+        rollout = records.store_outcome(out, job, run_rollout(job, world))
         if hold is not None:
             hold()
         return rollout

@@ -142,13 +142,14 @@ def test_try_runs_one_rollout_with_the_live_view_and_keeps_its_frames(
     r = live.try_case(spec, "lift:7", out_dir=out, on_view=on_view)
     assert served and b"<html" in served[0].lower(), "no live view while the rollout ran"
     assert r.case.key == "lift:7" and r.exit_reason == "done", (r.exit_reason, r.error)
-    record = json.loads((out / "rollout.json").read_text())
+    record = json.loads((out / "rollouts" / "try" / "lift__7.json").read_text())
     assert record["harness_commit"] and len(record["frames"]) == 2
     for f in record["frames"]:
         data = (out / f).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n"
         assert int.from_bytes(data[16:20], "big") == 320
-    assert (out / "harness" / "harness.yaml").exists()  # the exported tree, repo untouched
+    trees = list((out / "trees").iterdir())  # the exported tree, the repository untouched
+    assert len(trees) == 1 and (trees[0] / "harness.yaml").exists()
     from hevo.plugins.interfaces import _browser
 
     assert _browser.shared() is None, "try must not leave a browser running"
