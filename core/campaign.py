@@ -167,6 +167,10 @@ class Campaign:
         sec = self.spec.section("agent")
         sec.pop("type")
         self.agent_probe: TaskAgent = agent_cls(agent_cls.Config(**sec))  # type: ignore[assignment]
+        from .sandbox import check_available
+
+        # untrusted code never runs unsandboxed unless the spec says `sandbox: {mode: off}`
+        check_available(self.spec.sandbox.mode)
         for plugin in (self.agent_probe, self.optimizer, self.selector, self.executor):
             plugin.preflight()
 

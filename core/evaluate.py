@@ -330,6 +330,9 @@ def evaluate_grid(spec_path: Path, harness_refs: Sequence[str] | None = None,
 
     t0 = time.monotonic()
     if jobs:
+        from .sandbox import check_available
+
+        check_available(spec.sandbox.mode)
         executor: Executor = reg.build("executor", spec.section("executor"))  # type: ignore[assignment]
         try:
             executor.run(jobs, on_done, should_drain=over_budget)

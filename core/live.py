@@ -283,6 +283,9 @@ def try_case(spec_path: Path, case: str | Case, harness_ref: str | None = None,
         max_frames=max_frames, retries=0, tree=exported.tree, campaign=spec.name,
         sandbox=spec.sandbox.model_dump(mode="json"),
     )
+    from .sandbox import check_available
+
+    check_available(spec.sandbox.mode)
     unsubscribe = subscribe(on_view) if on_view is not None else None
     world = RolloutWorld()
     try:

@@ -117,7 +117,8 @@ def world() -> RolloutWorld:
 class Zygote:
     """The worker's handle on one zygote process (see ``core/zygote.py``)."""
 
-    def __init__(self, role: str, policy: Any, trees_root: str | None) -> None:
+    def __init__(self, role: str, policy: Any, trees_root: str | None,
+                 preload: tuple[str, ...] = ()) -> None:
         from . import sandbox
 
         self.role = role
@@ -129,6 +130,8 @@ class Zygote:
                 "--role", role, "--trees", "/trees" if isolate else (trees_root or "/")]
         if isolate:
             argv.append("--isolate")
+        if preload:
+            argv += ["--preload", ",".join(preload)]
         self.proc = sandbox.Sandboxed(argv, policy, pass_fds=(child.fileno(),), capture=False)
         child.close()
         self._sock = parent
@@ -201,7 +204,7 @@ def _agent_zygote(w: RolloutWorld, job: RolloutJob, agent: TaskAgent) -> Zygote:
         rw = tuple((p, p) for p, writable in paths if writable)
         policy = sandbox.policy_from_spec(job.sandbox, ro_binds=ro, rw_binds=rw,
                                           network=network, env=env, nested=True, wall_s=None)
-        return Zygote("agent", policy, None)
+        return Zygote("agent", policy, None, preload=(type(agent).__module__,))
 
     return w.zygote("agent", key, start)
 

@@ -57,9 +57,17 @@ def _mount(libc: Any, src: str, dst: str, fstype: str | None, flags: int) -> Non
                       ctypes.c_ulong(flags), None), f"mount {dst}")
 
 
-def _drop_privileges(libc: Any) -> None:
+def _drop_privileges(libc: Any, become_sandbox_user: bool) -> None:
     for cap in range(64):
         libc.prctl(_PR_CAPBSET_DROP, cap, 0, 0, 0)  # EINVAL past the last cap: fine
+    if become_sandbox_user:
+        # the sandbox's own uid on the host (see core/sandbox.py): RLIMIT_NPROC and file
+        # ownership hold for it, and switching to it from uid 0 clears every capability
+        from .sandbox import SANDBOX_UID
+
+        os.setgroups([])
+        os.setgid(SANDBOX_UID)
+        os.setuid(SANDBOX_UID)
 
     class Header(ctypes.Structure):
         _fields_ = [("version", ctypes.c_uint32), ("pid", ctypes.c_int)]
@@ -84,7 +92,7 @@ def _enter_private_namespace(libc: Any, tree_src: str | None) -> None:
         _mount(libc, "none", "/harness", None,
                _MS_REMOUNT | _MS_BIND | _MS_RDONLY | _MS_NOSUID | _MS_NODEV)
         _check(libc.umount2(b"/trees", _MNT_DETACH), "umount /trees")
-    _drop_privileges(libc)
+    _drop_privileges(libc, become_sandbox_user=True)
 
 
 def _run_role(role: str, channel: Channel, root: Path) -> None:
@@ -126,6 +134,13 @@ def _child(role: str, fd: int, tree: str | None, trees: str, isolate: bool) -> N
             _libc().prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
             root = Path(trees) / (tree or "")
         os.chdir(str(root) if role == "harness" else "/tmp")
+        # a child's console is no channel: it goes nowhere, so a child that floods it cannot
+        # block a later rollout's child on a shared pipe (what an agent sees travels only as
+        # tool results, bounded by the worker)
+        null = os.open(os.devnull, os.O_RDWR)
+        for std in (0, 1, 2):
+            os.dup2(null, std)
+        os.close(null)
         _run_role(role, Channel.from_fd(fd), root)
     except ProtocolError:
         code = 3
@@ -156,8 +171,9 @@ def main(argv: list[str] | None = None) -> int:
     libc = _libc()
     libc.prctl(_PR_SET_DUMPABLE, 0, 0, 0, 0)
     libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)  # dies with its worker
-    for mod in ["numpy", "pydantic", "yaml", "hevo.core.tools", "hevo.core.harness_host",
-                "hevo.core.agent_host", *filter(None, args.preload.split(","))]:
+    for mod in ["numpy", "pydantic", "yaml", "hevo.core.tools", "hevo.core.harness",
+                "hevo.core.harness_host", "hevo.core.agent_host",
+                *filter(None, args.preload.split(","))]:
         try:
             importlib.import_module(mod)
         except Exception as e:  # a preload is only a speed-up
