@@ -182,7 +182,8 @@ def _harness_zygote(w: RolloutWorld, job: RolloutJob) -> Zygote:
     key = json.dumps([job.sandbox, root], sort_keys=True, default=str)
 
     def start() -> Zygote:
-        binds = ((root, "/trees"), (root, "/harness")) if job.sandbox.get("mode") != "off" else ()
+        binds = (((root, "/trees"), (root, "/harness")) if job.sandbox.get("mode") != "off"
+                 else ((root, root),))  # off: the host path itself
         policy = sandbox.policy_from_spec(job.sandbox, ro_binds=binds, network="none",
                                           env=sandbox.base_env(), nested=True, wall_s=None)
         return Zygote("harness", policy, root)
