@@ -65,7 +65,7 @@ def test_malformed_frames_are_protocol_errors(head: bytes, blobs: list[bytes]) -
 
 
 def test_oversized_frames_are_refused_without_reading_them() -> None:
-    a, b = _pair(max_bytes=1024)
+    a, _b = _pair(max_bytes=1024)
     with pytest.raises(ProtocolError):
         a.send({"op": "x", "blob": b"x" * 4096})
     raw_a, raw_b = socket.socketpair()
