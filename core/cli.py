@@ -40,7 +40,8 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("run_dir", type=Path)
     s.add_argument("--json", action="store_true", help="machine-readable output")
 
-    sub.add_parser("plugins", help="installed plugins: kind, name, distribution, version")
+    pl = sub.add_parser("plugins", help="installed plugins: kind, name, distribution, version")
+    pl.add_argument("--json", action="store_true", help="machine-readable output")
     sub.add_parser("schema", help="JSON Schema of a campaign spec with the installed plugins")
 
     i = sub.add_parser("init", help="create a harness repository from a shipped harness")
@@ -64,6 +65,18 @@ def _parser() -> argparse.ArgumentParser:
     rep.add_argument("run_dirs", type=Path, nargs="+")
     rep.add_argument("--out", type=Path, default=None,
                      help="where to write (default: RUN_DIR/report/, or ./report for several)")
+    rep.add_argument("--html", action="store_true",
+                     help="write the interactive page OUT/index.html instead (lineage, diffs, "
+                     "outcomes by case, rollout timelines and frames; works offline)")
+
+    sv = sub.add_parser("serve", help="the report page, served locally and updating while the "
+                        "campaign runs (read-only)")
+    sv.add_argument("run_dirs", type=Path, nargs="+", metavar="RUN_DIR|SWEEP_DIR")
+    sv.add_argument("--port", type=int, default=8765, help="default 8765; 0 picks a free one")
+    sv.add_argument("--host", default="127.0.0.1",
+                    help="address to bind (default 127.0.0.1: this machine only)")
+    sv.add_argument("--live-dir", type=Path, action="append", default=[],
+                    help="a folder of live-view announcements besides RUN_DIR/live (repeat)")
     return p
 
 
@@ -142,8 +155,20 @@ def cmd_status(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(load_status(args.run_dir), indent=2))
     else:
-        print_status(args.run_dir)
+        print_status(args.run_dir, _console())
     return 0
+
+
+def _console() -> Any:
+    """A console for tables: the terminal's width, or unlimited when piped (rich would cut a
+    pipe's lines to 80 columns); ``COLUMNS`` still wins when set."""
+    import os
+
+    from rich.console import Console
+
+    probe = Console()
+    wide = not probe.is_terminal and not os.environ.get("COLUMNS")
+    return Console(highlight=False, width=100_000 if wide else None)
 
 
 def cmd_plugins(args: argparse.Namespace) -> int:
@@ -152,11 +177,19 @@ def cmd_plugins(args: argparse.Namespace) -> int:
 
     from .plugins import KIND_LABEL, registry
 
+    infos = registry().all()
+    if args.json:
+        print(json.dumps([{"kind": i.kind, "name": i.name, "distribution": i.distribution,
+                           "version": i.version, "source": i.source,
+                           "class": f"{i.cls.__module__}.{i.cls.__qualname__}"} for i in infos],
+                         indent=2))
+        return 0
     t = Table("kind", "name", "distribution", "version", "source")
-    for info in registry().all():
+    for info in infos:
         t.add_row(KIND_LABEL.get(info.kind, info.kind), info.name, info.distribution,
                   info.version, info.source)
-    Console().print(t)
+    c: Console = _console()
+    c.print(t)
     return 0
 
 
@@ -176,9 +209,35 @@ def cmd_init(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
+    if args.html:
+        from .html_report import print_summary, write_html_report
+
+        print_summary(write_html_report(args.run_dirs, args.out))
+        return 0
     from .report import report
 
     report(args.run_dirs, args.out)
+    return 0
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from .serve import serve
+
+    console = Console(highlight=False, soft_wrap=True)
+
+    def ready(srv: Any) -> None:
+        console.print(f"serving {len(srv.runs)} run(s) read-only at [bold]{srv.url}[/] "
+                      "(Ctrl-C stops)")
+        if srv.host not in ("127.0.0.1", "localhost", "::1"):
+            console.print(f"[yellow]note:[/] bound to {srv.host}: anyone who can reach this "
+                          "machine can read these runs")
+
+    try:
+        serve(args.run_dirs, args.host, args.port, args.live_dir, on_ready=ready)
+    except KeyboardInterrupt:
+        console.print("stopped")
     return 0
 
 
@@ -234,6 +293,7 @@ _COMMANDS: dict[str, Any] = {
     "schema": cmd_schema,
     "init": cmd_init,
     "report": cmd_report,
+    "serve": cmd_serve,
 }
 
 if __name__ == "__main__":

@@ -1,0 +1,886 @@
+"""``hevo report --html`` and the data behind ``hevo serve``: one page a person can look at.
+
+The page (``core/templates/report.{html,css,js}``, inlined into ``index.html``) renders one JSON
+model (:func:`build_model`): every run's summary with intervals, its lineage of commits
+(baseline, promoted, rejected, gate-rejected attempts), its rounds, the outcome of every rollout
+by case, held-out results, cost and rollouts spent. A rollout's details (timeline, frames,
+failure signature) and a commit's diff are separate JSONP-style ``.js`` files that the page loads
+on demand with a ``<script>`` tag: that works from ``file://`` (where ``fetch`` is blocked) and
+over HTTP alike, so the static report and ``hevo serve`` share one page. Frames are shown as JPEG
+thumbnails (Pillow, else OpenCV, else the originals) that link to the originals in the run
+directory.
+
+Static layout (``OUT`` is ``RUN_DIR/report`` for one run)::
+
+    OUT/index.html                                   the page, data and code inlined
+    OUT/data/run<i>/rollouts/<label>/<case>.js       one rollout, on demand
+    OUT/data/run<i>/commits/<sha>.js                 one commit's message and diff, on demand
+    OUT/thumbs/run<i>/rollouts/<label>/<case>/frame_NNN.jpg
+
+The journal is read defensively: a field an older run lacks is shown as unknown, and fields that
+newer runs add (planned and run case counts, intervals, stop reasons) are shown when present.
+Everything the optimizer or a task agent wrote (commit messages, diffs, timeline text) is
+untrusted: the page puts it in the DOM only as text, and its Content-Security-Policy allows no
+network access at all.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import subprocess
+import threading
+import time
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from importlib.resources import files
+from pathlib import Path
+from typing import Any
+
+from .errors import HevoError
+
+#: bumped when the on-demand files change shape: a report written by another version rebuilds
+FORMAT = "hevo-report-1"
+THUMB_PX = 320
+#: bounds of what one rollout or commit file carries (records are bounded too; this is the page's)
+TEXT_CHARS = 20_000
+DATA_CHARS = 20_000
+DIFF_BYTES = 400_000
+_IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".webp", ".gif"}
+_SHA = re.compile(r"^[0-9a-f]{7,64}$")
+_LABEL = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
+_SLUG = re.compile(r"^[A-Za-z0-9_.\-]+$")
+_TEMPLATES = files("hevo.core") / "templates"
+
+try:  # the selection engineer's core/stats.py, once it exists; the same formula otherwise
+    from .stats import wilson as _stats_wilson
+except ImportError:  # pragma: no cover - until core/stats.py lands
+    _stats_wilson = None
+
+
+def wilson(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """Wilson score interval (95 % by default) for ``successes`` of ``n``; ``(0, 1)`` for n = 0."""
+    if n <= 0:
+        return (0.0, 1.0)
+    if _stats_wilson is not None:
+        got: Any = _stats_wilson(successes, n)
+        lo, hi = (got.lo, got.hi) if hasattr(got, "lo") else (got[0], got[1])
+        return (float(lo), float(hi))
+    p = successes / n
+    den = 1 + z * z / n
+    mid = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return (max(0.0, mid - half), min(1.0, mid + half))
+
+
+# --------------------------------------------------------------------------- reading a run
+
+
+def read_journal(run_dir: Path) -> list[dict[str, Any]]:
+    """The journal's whole records; a line still being written (no newline yet) is left out."""
+    try:
+        data = (run_dir / "journal.jsonl").read_bytes()
+    except OSError:
+        return []
+    out = []
+    for line in data.split(b"\n")[:-1]:
+        if not line.strip():
+            continue
+        try:
+            rec = json.loads(line)
+        except ValueError:
+            break  # a torn line: the campaign cuts it when it resumes
+        if isinstance(rec, dict) and isinstance(rec.get("event"), str):
+            out.append(rec)
+    return out
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def discover_runs(paths: Sequence[Path]) -> list[Path]:
+    """Run directories among ``paths``: each is a run directory (it holds ``journal.jsonl``) or
+    a sweep directory, whose run directories (up to three levels down) are taken in name order."""
+    out: list[Path] = []
+    for p in paths:
+        p = Path(p)
+        if (p / "journal.jsonl").is_file():
+            out.append(p)
+            continue
+        found = sorted({j.parent for pat in ("*/journal.jsonl", "*/*/journal.jsonl",
+                                             "*/*/*/journal.jsonl") for j in p.glob(pat)})
+        if not found:
+            raise HevoError(f"{p} is neither a run directory (no journal.jsonl) nor a sweep "
+                            "directory (no run directories inside); fix: pass the results_dir "
+                            "of a spec you have run")
+        out += found
+    seen: set[Path] = set()
+    uniq = []
+    for d in out:
+        r = d.resolve()
+        if r not in seen:
+            seen.add(r)
+            uniq.append(d)
+    return uniq
+
+
+def slug_of(case: str) -> str:
+    """File-name form of a case key, as :attr:`hevo.core.Case.slug` makes it."""
+    task, _, seed = case.rpartition(":")
+    return f"{task.replace('/', '__')}__{seed}"
+
+
+def _commit_of(x: Any) -> str | None:
+    if isinstance(x, str) and x:
+        return x
+    if isinstance(x, dict):
+        for k in ("commit", "harness_commit", "sha"):
+            if isinstance(x.get(k), str) and x[k]:
+                return str(x[k])
+    return None
+
+
+def _num(x: Any) -> int | None:
+    return int(x) if isinstance(x, int | float) and not isinstance(x, bool) else None
+
+
+# --------------------------------------------------------------------------- git (read-only)
+
+
+class GitReader:
+    """Plain reads of the harness repository with hooks, fsmonitor, pagers, external diff and
+    textconv drivers disabled, and no optional locks (reading never writes the repository)."""
+
+    def __init__(self, repo: Path | None) -> None:
+        self.repo = repo if repo is not None and repo.is_dir() else None
+        if self.repo is not None and self._run("rev-parse", "--git-dir") is None:
+            self.repo = None
+        self._info: dict[str, dict[str, Any]] = {}
+        self._missing: set[str] = set()
+
+    def _run(self, *args: str, stdin: str | None = None) -> str | None:
+        if self.repo is None:
+            return None
+        env = {k: v for k, v in os.environ.items() if not k.startswith("GIT_")}
+        env.update(GIT_OPTIONAL_LOCKS="0", GIT_TERMINAL_PROMPT="0", GIT_PAGER="cat", PAGER="cat",
+                   GIT_CONFIG_NOSYSTEM="1")
+        cmd = ["git", "-C", str(self.repo), "-c", "core.hooksPath=/dev/null",
+               "-c", "core.fsmonitor=false", "-c", "diff.external=", "--no-pager", *args]
+        try:
+            res = subprocess.run(cmd, capture_output=True, input=stdin, env=env, timeout=60,
+                                 text=True, errors="replace")
+        except (OSError, subprocess.TimeoutExpired):
+            return None
+        return res.stdout if res.returncode == 0 else None
+
+    def commits(self, shas: Iterable[str]) -> dict[str, dict[str, Any]]:
+        """``{sha: {parents, time, author, message}}`` for the commits the repository has."""
+        want = [s for s in dict.fromkeys(shas) if _SHA.match(s) and s not in self._info
+                and s not in self._missing]
+        if want:
+            check = self._run("cat-file", "--batch-check", stdin="\n".join(want) + "\n") or ""
+            have = [ln.split()[0] for ln in check.splitlines() if ln.endswith(" commit")
+                    or " commit " in ln]
+            self._missing.update(s for s in want if s not in have)
+            if have:
+                out = self._run("log", "--no-walk=unsorted", "-z", "--no-color",
+                                "--format=%H%x1f%P%x1f%at%x1f%an%x1f%B", *have) or ""
+                for rec in out.split("\0"):
+                    parts = rec.lstrip("\n").split("\x1f", 4)
+                    if len(parts) == 5:
+                        sha, parents, at, author, msg = parts
+                        self._info[sha] = {"parents": parents.split(), "time": int(at or 0),
+                                           "author": author, "message": msg.rstrip()}
+        return {s: self._info[s] for s in shas if s in self._info}
+
+    def diff(self, parent: str | None, sha: str) -> dict[str, Any]:
+        """The change ``parent -> sha`` (``parent`` None: against the empty tree)."""
+        base = parent or "4b825dc642cb6eb9a060e54bf8d69288fbee4904"  # git's empty tree
+        flags = ("--no-ext-diff", "--no-textconv", "--no-color", "-M")
+        stat = self._run("diff", *flags, "--numstat", "-z", base, sha)
+        patch = self._run("diff", *flags, base, sha)
+        if stat is None or patch is None:
+            return {"error": "the harness repository does not have this commit or its parent"}
+        files_: list[dict[str, Any]] = []
+        parts = stat.split("\0")
+        i = 0
+        while i < len(parts) and parts[i]:
+            fields = parts[i].split("\t")
+            if len(fields) == 3 and fields[2] == "" and i + 2 < len(parts):  # a rename: 2 paths
+                path = f"{parts[i + 1]} -> {parts[i + 2]}"
+                i += 3
+            else:
+                path = fields[2] if len(fields) > 2 else parts[i]
+                i += 1
+            files_.append({"path": path, "added": fields[0], "removed": fields[1]})
+        raw = patch.encode()
+        cut = max(0, len(raw) - DIFF_BYTES)
+        return {"parent": parent, "files": files_,
+                "diff": raw[:DIFF_BYTES].decode(errors="replace") if cut else patch,
+                "diff_cut_bytes": cut}
+
+
+# --------------------------------------------------------------------------- the model
+
+
+@dataclass(frozen=True)
+class Urls:
+    """Where the page finds what it loads on demand: relative to ``index.html`` in a static
+    report, server routes under ``hevo serve``."""
+
+    rollout: str  # template with {run} {label} {slug}
+    commit: str   # template with {run} {sha}
+    frame: Callable[[int, Path, str], str]   # (run index, run dir, frame path in it) -> URL
+    thumb: Callable[[int, Path, str], str]
+
+
+def _eval_view(x: dict[str, Any]) -> dict[str, Any]:
+    """One evaluation as the page shows it: planned and run counts, successes, Wilson interval."""
+    rolls = x["rollouts"]
+    if x["finished"] and x["successes"] is not None:
+        s, n_run = int(x["successes"]), int(x["n_run"] if x["n_run"] is not None else len(rolls))
+    else:
+        s = sum(1 for r in rolls.values() if r.get("success"))
+        n_run = len(rolls)
+    n = x["n"] if x["n"] is not None else n_run + int(x["saved"] or 0)
+    ci = x.get("ci95")
+    if not (isinstance(ci, list | tuple) and len(ci) == 2
+            and all(isinstance(v, int | float) for v in ci)):
+        ci = list(wilson(s, n_run)) if n_run else None
+    return {"label": x["label"], "commit": x["commit"], "set": x["set"], "successes": s,
+            "n": n, "n_run": n_run, "ci95": [round(float(c), 4) for c in ci] if ci else None,
+            "saved": int(x["saved"] or 0), "finished": bool(x["finished"]), "stop": x["stop"],
+            "infra_errors": sum(1 for r in rolls.values()
+                                if r.get("exit_reason") == "infra_error"),
+            "cost_usd": round(sum(float(r.get("cost_usd") or 0) for r in rolls.values()), 6)}
+
+
+#: one character per rollout outcome in the case grid
+CODES = {"success": "1", "done": "d", "turn_limit": "t", "time_limit": "T", "agent_crash": "c",
+         "infra_error": "E", "agent_stopped": "s"}
+
+
+def _case_order(cases: Iterable[str], tasks: Sequence[str]) -> list[str]:
+    rank = {t: i for i, t in enumerate(tasks)}
+
+    def key(c: str) -> tuple[int, str, int]:
+        task, _, seed = c.rpartition(":")
+        return (rank.get(task, len(rank)), task, int(seed) if seed.isdigit() else 0)
+
+    return sorted(set(cases), key=key)
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:
+        return True  # exists, not ours
+    return True
+
+
+def load_run(run_dir: Path, idx: int, urls: Urls, git: GitReader | None = None,
+             live_dirs: Sequence[Path] = ()) -> dict[str, Any]:
+    """Everything the page shows about one run directory, from its journal, spec, records' index
+    and the harness repository."""
+    recs = read_journal(run_dir)
+    spec = _read_json(run_dir / "spec.json") or {}
+    started = next((r for r in recs if r["event"] == "campaign_started"), None) or {}
+    baseline = _commit_of(started.get("baseline"))
+
+    evals: dict[str, dict[str, Any]] = {}
+
+    def ev(label: str, commit: Any = None) -> dict[str, Any]:
+        x = evals.setdefault(label, {"label": label, "commit": None, "set": label.split("-")[0],
+                                     "n": None, "n_run": None, "successes": None, "saved": 0,
+                                     "finished": False, "stop": None, "ci95": None,
+                                     "rollouts": {}, "t0": None})
+        if x["commit"] is None and _commit_of(commit):
+            x["commit"] = _commit_of(commit)
+        return x
+
+    gates: list[dict[str, Any]] = []
+    proposals: list[dict[str, Any]] = []
+    rounds: dict[int, dict[str, Any]] = {}
+    heldout: dict[str, dict[str, Any]] = {}
+    finished = stopped = None
+    for r in recs:
+        e = r["event"]
+        label = r.get("label")
+        if e == "evaluation_started" and isinstance(label, str):
+            x = ev(label, r.get("commit"))
+            x["n"] = _num(r.get("n"))
+            x["t0"] = r.get("t")
+        elif e == "rollout" and isinstance(label, str) and isinstance(r.get("case"), str):
+            ev(label)["rollouts"][r["case"]] = r
+        elif e == "evaluation_finished" and isinstance(label, str):
+            x = ev(label, r.get("commit"))
+            x["finished"] = True
+            x["successes"] = _num(r.get("successes"))
+            x["n_run"] = _num(r.get("n_run", r.get("n")))
+            x["saved"] = _num(r.get("saved")) or 0
+            if "n_run" in r and _num(r.get("n")) is not None:
+                x["n"] = _num(r.get("n"))
+            x["ci95"] = r.get("ci95")
+            x["stop"] = next((r[k] for k in ("stop_reason", "stop", "stopped") if r.get(k)), None)
+        elif e == "proposal":
+            proposals.append(r)
+        elif e == "gate":
+            gates.append(r)
+        elif e == "round" and isinstance(r.get("round"), dict):
+            idx_ = _num(r["round"].get("index"))
+            if idx_ is not None:
+                rounds[idx_] = r
+        elif e == "heldout" and _commit_of(r.get("commit")):
+            heldout[str(r.get("node"))] = r
+        elif e == "campaign_finished":
+            finished = r
+        elif e == "stopped":
+            stopped = r
+    views = {k: _eval_view(x) for k, x in evals.items()}
+
+    def view_of(commit: str | None, which: str = "train") -> dict[str, Any] | None:
+        return views.get(f"{which}-{commit[:12]}") if commit else None
+
+    # ---- cases and the outcome codes of every evaluation, aligned to them
+    tasks = {w: list((spec.get(w) or {}).get("tasks") or []) for w in ("train", "heldout")}
+    case_lists: dict[str, list[str]] = {}
+    for w in ("train", "heldout"):
+        case_lists[w] = _case_order((c for x in evals.values() if x["set"] == w
+                                     for c in x["rollouts"]), tasks[w])
+    codes: dict[str, str] = {}
+    for label, x in evals.items():
+        cl = case_lists.get(x["set"])
+        if cl is None:
+            continue
+        rolls = x["rollouts"]
+        codes[label] = "".join(
+            "." if c not in rolls else
+            CODES["success"] if rolls[c].get("success") else
+            CODES.get(str(rolls[c].get("exit_reason")), "0") for c in cl)
+
+    # ---- rounds, including one in progress
+    round_list: list[dict[str, Any]] = []
+    champion = baseline
+    champ_at: dict[int, str | None] = {}
+    for t in sorted(rounds):
+        r = rounds[t]
+        rd = r["round"]
+        dec = rd.get("decision") if isinstance(rd.get("decision"), dict) else {}
+        champ = _commit_of(rd.get("champion")) or champion
+        chall = _commit_of(rd.get("challenger"))
+        champ_at[t] = champ
+        promoted = bool(dec.get("promote")) and chall is not None
+        round_list.append({
+            "index": t, "champion": champ, "challenger": chall, "pending": None,
+            "promoted": promoted, "decision": "promoted" if promoted else
+            ("gate" if chall is None else "rejected"),
+            "reason": str(dec.get("reason", "")), "statistic": dec.get("statistic") or {},
+            "attempts": _num(rd.get("attempts")), "summary": str(rd.get("summary", "")),
+            "saved": _num(rd.get("saved_rollouts")) or 0,
+            "champion_eval": view_of(champ) or _fallback_eval(rd, "champion"),
+            "challenger_eval": view_of(chall) or (_fallback_eval(rd, "challenger") if chall
+                                                  else None),
+            "timings": r.get("timings") or {},
+            "extra": {k: v for k, v in rd.items() if k not in _ROUND_KNOWN},
+        })
+        if promoted:
+            champion = chall
+    done_rounds = max(rounds) if rounds else 0
+    later = sorted({_num(g.get("round")) or 0 for g in gates + proposals} - {0})
+    for t in [t for t in later if t > done_rounds]:
+        passed = next((g for g in gates if g.get("round") == t and g.get("passed")), None)
+        chall = _commit_of(passed.get("commit")) if passed else None
+        champ_at[t] = champion
+        cv = view_of(chall)
+        round_list.append({
+            "index": t, "champion": champion, "challenger": chall,
+            "pending": "evaluating" if cv else ("gated" if passed else "proposing"),
+            "promoted": False, "decision": "pending", "reason": "", "statistic": {},
+            "attempts": sum(1 for g in gates if g.get("round") == t),
+            "summary": str(passed.get("summary", "")) if passed else "", "saved": 0,
+            "champion_eval": view_of(champion), "challenger_eval": cv, "timings": {},
+            "extra": {}})
+
+    # ---- the lineage: one node per commit (and one per gated attempt that made none)
+    nodes: dict[str, dict[str, Any]] = {}
+    rank = {"baseline": 5, "promoted": 4, "evaluating": 3, "rejected": 2, "gate": 1}
+
+    def node(key: str, commit: str | None, kind: str, t: int | None) -> dict[str, Any]:
+        n = nodes.get(key)
+        if n is None:
+            n = nodes[key] = {"id": key, "commit": commit, "kind": kind, "rounds": [],
+                              "attempts": [], "parent": None, "summary": "", "decision": None}
+        elif rank[kind] > rank[n["kind"]]:
+            n["kind"] = kind
+        if t is not None and t not in n["rounds"]:
+            n["rounds"].append(t)
+        return n
+
+    if baseline:
+        node(baseline, baseline, "baseline", None)["summary"] = "baseline"
+    for g in gates:
+        t = _num(g.get("round")) or 0
+        c = _commit_of(g.get("commit"))
+        key = c or f"r{t:03d}-a{_num(g.get('attempt')) or 0}"
+        n = node(key, c, "gate" if not g.get("passed") else "evaluating", t)
+        n["summary"] = n["summary"] or str(g.get("summary") or "")
+        res = g.get("result") if isinstance(g.get("result"), dict) else {}
+        n["attempts"].append({
+            "round": t, "attempt": _num(g.get("attempt")), "passed": bool(g.get("passed")),
+            "failures": list(g.get("failures") or []), "reasons": list(g.get("reasons") or []),
+            "changed_paths": list(res.get("changed_paths") or []),
+            "tests_output": str(res.get("tests_output") or "")[-TEXT_CHARS:],
+            "wall_s": res.get("wall_s"),
+            "proposal": next((str(p.get("message") or "")[:TEXT_CHARS] for p in proposals
+                              if p.get("round") == g.get("round")
+                              and p.get("attempt") == g.get("attempt")), ""),
+            "error": next((p.get("error") for p in proposals if p.get("round") == g.get("round")
+                           and p.get("attempt") == g.get("attempt")), None)})
+        if n["parent"] is None:
+            n["parent"] = champ_at.get(t, champion)
+    for rd in round_list:
+        c = rd["challenger"]
+        if c is None:
+            continue
+        kind = "promoted" if rd["promoted"] else ("evaluating" if rd["pending"] else "rejected")
+        n = node(c, c, kind, rd["index"])
+        n["summary"] = n["summary"] or rd["summary"]
+        if n["parent"] is None:
+            n["parent"] = rd["champion"]
+        if not rd["pending"]:
+            n["decision"] = {"round": rd["index"], "promote": rd["promoted"],
+                             "reason": rd["reason"], "statistic": rd["statistic"]}
+    for n in nodes.values():
+        if n["kind"] == "evaluating" and not any(r["challenger"] == n["commit"] and r["pending"]
+                                                 for r in round_list):
+            n["kind"] = "rejected"  # passed the gate, its round not recorded (an older journal)
+    info = (git or GitReader(None)).commits([n["commit"] for n in nodes.values() if n["commit"]])
+    for n in nodes.values():
+        c = n["commit"]
+        meta = info.get(c or "", {})
+        parents = meta.get("parents") or []
+        if parents and parents[0] in nodes and parents[0] != c:
+            n["parent"] = parents[0]  # git's own parent, when it is in the lineage
+        if n["kind"] == "baseline" or n["parent"] == n["id"] or n["parent"] not in nodes:
+            n["parent"] = None if n["kind"] == "baseline" else (baseline if baseline in nodes
+                                                                 and n["id"] != baseline
+                                                                 else None)
+        n["git_parent"] = parents[0] if parents else None
+        n["message"] = meta.get("message") or n["summary"]
+        n["subject"] = (n["message"].splitlines() or [""])[0] if n["message"] else ""
+        n["time"] = meta.get("time")
+        n["author"] = meta.get("author")
+        n["train"] = view_of(c)
+        n["heldout"] = [{"node": k, **(view_of(c, "heldout") or {})} for k, h in heldout.items()
+                        if _commit_of(h.get("commit")) == c]
+        n["in_repo"] = bool(meta)
+
+    # ---- held-out, cost, live views
+    held = []
+    for name, h in heldout.items():
+        c = _commit_of(h.get("commit"))
+        v = view_of(c, "heldout")
+        s, n_ = _num(h.get("successes")), _num(h.get("n_run", h.get("n")))
+        if v is None and s is not None and n_:
+            v = {"label": f"heldout-{(c or '')[:12]}", "successes": s, "n": _num(h.get("n")),
+                 "n_run": n_, "ci95": list(wilson(s, n_))}
+        held.append({"node": name, "commit": c, **(v or {})})
+    rolls = [r for r in recs if r["event"] == "rollout"]
+    cost = {
+        "agent_usd": round(sum(float(r.get("cost_usd") or 0) for r in rolls), 6),
+        "optimizer_usd": round(sum(float(p.get("cost_usd") or 0) for p in proposals), 6),
+        "agent_tokens": sum(int(r.get("tokens") or 0) for r in rolls),
+        "optimizer_tokens": sum(int((p.get("usage") or {}).get("input_tokens") or 0)
+                                + int((p.get("usage") or {}).get("output_tokens") or 0)
+                                for p in proposals),
+        "rollouts_run": sum(1 for r in rolls if not r.get("cached")),
+        "rollouts_cached": sum(1 for r in rolls if r.get("cached")),
+        "rollouts_saved": sum(v["saved"] for v in views.values()),
+        "rollouts_retried": sum(1 for r in rolls if (_num(r.get("attempts")) or 1) > 1),
+        "infra_errors": sum(1 for r in rolls if r.get("exit_reason") == "infra_error"),
+        "rollout_s": round(sum(float(r.get("wall_s") or 0) for r in rolls), 1),
+        "campaign_s": round(float(recs[-1].get("t", 0)) - float(recs[0].get("t", 0)), 1)
+        if len(recs) > 1 else 0.0,
+        "proposals": len(proposals), "gate_rejections": sum(1 for g in gates
+                                                            if not g.get("passed")),
+    }
+    cost["total_usd"] = round(cost["agent_usd"] + cost["optimizer_usd"], 6)
+    live = _live_views(live_dirs, evals) if live_dirs else []
+
+    base_view = view_of(baseline)
+    champ_view = view_of(champion)
+    state = ("finished" if finished else f"stopped: {stopped.get('reason', '')}" if stopped
+             else "in progress" if recs else "not started")
+    return {
+        "id": idx, "dir": str(run_dir), "name": spec.get("name") or run_dir.name,
+        "selector": (spec.get("selector") or {}).get("type"),
+        "agent": (spec.get("agent") or {}).get("type"),
+        "optimizer": (spec.get("optimizer") or {}).get("type"),
+        "simulator": (spec.get("simulator") or {}).get("type"),
+        "b": _num(started.get("b")), "rounds_planned": _num(spec.get("rounds",
+                                                                  started.get("rounds"))),
+        "baseline": baseline, "champion": champion, "state": state,
+        "finished": finished is not None, "harness": started.get("harness"),
+        "harness_found": bool(git and git.repo), "started_t": started.get("t"),
+        "baseline_eval": base_view, "champion_eval": champ_view,
+        "cases": {w: [[c, slug_of(c)] for c in cl] for w, cl in case_lists.items()},
+        "evals": views, "codes": codes, "rounds": round_list,
+        "nodes": sorted(nodes.values(), key=lambda n: (min(n["rounds"] or [0]), n["id"])),
+        "heldout": held, "cost": cost, "live": live,
+        "urls": {"rollout": urls.rollout.replace("{run}", str(idx)),
+                 "commit": urls.commit.replace("{run}", str(idx))},
+    }
+
+
+_ROUND_KNOWN = {"index", "champion", "challenger", "gate", "attempts", "champion_successes",
+                "challenger_successes", "decision", "summary", "usage", "saved_rollouts"}
+
+
+def _fallback_eval(rd: dict[str, Any], who: str) -> dict[str, Any] | None:
+    """A round's own counts when the evaluation's journal records are not there."""
+    s = _num(rd.get(f"{who}_successes"))
+    obj = rd.get(who) if isinstance(rd.get(who), dict) else {}
+    s = _num(obj.get("successes")) if s is None else s
+    n = _num(obj.get("n_run", obj.get("n")))
+    if s is None:
+        return None
+    return {"successes": s, "n": _num(obj.get("n")) or n, "n_run": n,
+            "ci95": list(wilson(s, n)) if n else None, "saved": 0, "finished": True}
+
+
+def _live_views(dirs: Sequence[Path], evals: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
+    """Live views (``core/live.py`` announcements) of rollouts of this run that still run."""
+    from .live import read_views
+
+    out = []
+    for d in dirs:
+        if not d.is_dir():
+            continue
+        for v in read_views(d):
+            x = evals.get(v.label)
+            if x is None or x["finished"] or not v.url.startswith(("http://", "https://")):
+                continue
+            done = x["rollouts"].get(v.case)
+            if done is not None and float(done.get("t", 0)) >= v.started:
+                continue  # that rollout has finished since the view opened
+            if not _pid_alive(v.pid):
+                continue
+            out.append({"url": v.url, "case": v.case, "label": v.label, "pid": v.pid,
+                        "started": v.started, "interface": v.interface})
+    return out
+
+
+def build_model(run_dirs: Sequence[Path], urls: Urls, mode: str = "static",
+                gits: dict[str, GitReader] | None = None,
+                live_dirs: Sequence[Path] = ()) -> dict[str, Any]:
+    """The page's whole model for ``run_dirs`` (``gits`` caches repository readers by path)."""
+    gits = gits if gits is not None else {}
+    runs = []
+    for i, d in enumerate(run_dirs):
+        started = next((r for r in read_journal(d) if r["event"] == "campaign_started"), {})
+        spec = _read_json(d / "spec.json") or {}
+        repo = started.get("harness") or (spec.get("harness") or {}).get("repo")
+        key = str(repo or "")
+        if key not in gits:
+            gits[key] = GitReader(Path(repo) if repo else None)
+        own = [*live_dirs, d / "live"]
+        runs.append(load_run(d, i, urls, gits[key], own))
+    return {"format": FORMAT, "mode": mode, "generated": time.strftime("%Y-%m-%d %H:%M:%S"),
+            "runs": runs, "signatures": _signature_meanings()}
+
+
+def _signature_meanings() -> dict[str, str]:
+    from .evidence import SIGNATURES
+
+    return dict(SIGNATURES)
+
+
+# --------------------------------------------------------------------------- on-demand files
+
+
+def _cut(text: str, limit: int) -> tuple[str, int]:
+    return (text, 0) if len(text) <= limit else (text[:limit], len(text) - limit)
+
+
+def _inside(run_dir: Path, rel: str) -> Path | None:
+    """``run_dir / rel`` if it is a file inside the run directory (no escape by ``..`` or link)."""
+    try:
+        root = run_dir.resolve()
+        p = (run_dir / rel).resolve()
+    except (OSError, ValueError):
+        return None
+    return p if p.is_relative_to(root) and p.is_file() else None
+
+
+def record_path(run_dir: Path, label: str, slug: str) -> Path | None:
+    if not (_LABEL.match(label) and _SLUG.match(slug)):
+        return None
+    return _inside(run_dir, f"rollouts/{label}/{slug}.json")
+
+
+def rollout_payload(run_dir: Path, idx: int, label: str, slug: str, urls: Urls,
+                    journal_event: dict[str, Any] | None = None) -> dict[str, Any] | None:
+    """One rollout for the page: its record (bounded), signature and frames (thumbnail and
+    original URLs), or None when there is no record."""
+    path = record_path(run_dir, label, slug)
+    raw = _read_json(path) if path else None
+    if not isinstance(raw, dict):
+        return None
+    sigs: list[str] | None = None
+    try:
+        from .evidence import signatures
+        from .models import Rollout
+
+        sigs = signatures(Rollout.model_validate(raw))
+    except Exception:
+        sigs = None  # a record of another version: shown without a signature
+    frames: list[dict[str, Any]] = []
+    index: dict[str, int] = {}
+
+    def frame(rel: Any, event: int | None) -> int | None:
+        if not isinstance(rel, str) or Path(rel).suffix.lower() not in _IMAGE_SUFFIXES:
+            return None
+        if rel in index:
+            if event is not None and frames[index[rel]]["event"] is None:
+                frames[index[rel]]["event"] = event
+            return index[rel]
+        if _inside(run_dir, rel) is None:
+            return None
+        index[rel] = len(frames)
+        frames.append({"path": rel, "event": event, "thumb": urls.thumb(idx, run_dir, rel),
+                       "full": urls.frame(idx, run_dir, rel)})
+        return index[rel]
+
+    timeline = []
+    cut_text = 0
+    events = raw.get("timeline") if isinstance(raw.get("timeline"), list) else []
+    for i, e in enumerate(events):
+        if not isinstance(e, dict):
+            continue
+        text, c1 = _cut(str(e.get("text") or ""), TEXT_CHARS)
+        data = e.get("data")
+        if data is not None:
+            dumped = json.dumps(data, default=str)
+            if len(dumped) > DATA_CHARS:
+                data, c1 = dumped[:DATA_CHARS], c1 + len(dumped) - DATA_CHARS
+        cut_text += c1
+        imgs = [k for k in (frame(p, i) for p in (e.get("images") or [])) if k is not None]
+        timeline.append({"t": e.get("t"), "kind": e.get("kind"), "name": e.get("name"),
+                         "arguments": e.get("arguments"), "text": text, "data": data,
+                         "is_error": bool(e.get("is_error")), "images": imgs})
+    for p in raw.get("frames") or []:
+        frame(p, None)
+    err, c2 = _cut(str(raw.get("error") or ""), TEXT_CHARS)
+    case = raw.get("case") if isinstance(raw.get("case"), dict) else {}
+    usage = raw.get("usage") if isinstance(raw.get("usage"), dict) else {}
+    ev = journal_event or {}
+    return {
+        "label": label, "slug": slug, "case": f"{case.get('task')}:{case.get('seed')}",
+        "harness_commit": raw.get("harness_commit"), "agent": raw.get("agent"),
+        "success": bool(raw.get("success")), "exit_reason": raw.get("exit_reason"),
+        "signatures": sigs, "wall_s": raw.get("wall_s"), "turns": raw.get("turns"),
+        "tool_calls": raw.get("tool_calls"), "attempts": raw.get("attempts"),
+        "cached": bool(raw.get("cached")), "instruction": str(raw.get("instruction") or ""),
+        "error": err or None, "tokens": int(usage.get("input_tokens") or 0)
+        + int(usage.get("output_tokens") or 0), "cost_usd": ev.get("cost_usd"),
+        "truncated": raw.get("truncated") or {}, "cut_chars": cut_text + c2,
+        "timeline": timeline, "frames": frames,
+        "final_frame": len(frames) - 1 if frames else None,
+    }
+
+
+def commit_payload(git: GitReader, sha: str, parent: str | None) -> dict[str, Any]:
+    meta = git.commits([sha]).get(sha)
+    if meta is None:
+        return {"sha": sha, "error": "the harness repository is not there or lacks this commit"}
+    parents = meta.get("parents") or []
+    d = git.diff(parent if parent else (parents[0] if parents else None), sha)
+    return {"sha": sha, "message": meta["message"], "author": meta.get("author"),
+            "time": meta.get("time"), "parents": parents, **d}
+
+
+def jsonp(key: str, payload: Any) -> str:
+    return f"hevoLoad({json.dumps(key)}, {script_json(payload)});\n"
+
+
+def script_json(obj: Any) -> str:
+    """JSON that is safe inside a ``<script>`` element and as JavaScript source."""
+    return (json.dumps(obj, default=str, separators=(",", ":"), ensure_ascii=False)
+            .replace("<", "\\u003c").replace(">", "\\u003e").replace("&", "\\u0026")
+            .replace("\u2028", "\\u2028").replace("\u2029", "\\u2029"))
+
+
+# --------------------------------------------------------------------------- thumbnails
+
+
+def _thumbnailer() -> Callable[[Path, int], bytes] | None:
+    """JPEG thumbnails with Pillow, else OpenCV; None when neither is installed."""
+    try:
+        from PIL import Image
+
+        def pil(src: Path, px: int) -> bytes:
+            import io
+
+            with Image.open(src) as im:
+                im.draft("RGB", (px, px))
+                rgb = im.convert("RGB")
+                rgb.thumbnail((px, px))
+                buf = io.BytesIO()
+                rgb.save(buf, "JPEG", quality=78)
+                return buf.getvalue()
+
+        return pil
+    except ImportError:
+        pass
+    try:
+        import cv2
+
+        def ocv(src: Path, px: int) -> bytes:
+            img = cv2.imread(str(src), cv2.IMREAD_COLOR)
+            if img is None:
+                raise ValueError(f"{src}: not a picture")
+            h, w = img.shape[:2]
+            s = min(1.0, px / max(h, w))
+            if s < 1:
+                img = cv2.resize(img, (max(1, round(w * s)), max(1, round(h * s))),
+                                 interpolation=cv2.INTER_AREA)
+            ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 78])
+            if not ok:
+                raise ValueError(f"{src}: could not encode a thumbnail")
+            return bytes(buf)
+
+        return ocv
+    except ImportError:
+        return None
+
+
+# --------------------------------------------------------------------------- the page
+
+
+def render_page(model: dict[str, Any], title: str = "hevo report") -> str:
+    """``index.html``: the template with its style, code and ``model`` inlined."""
+    html = (_TEMPLATES / "report.html").read_text()
+    css = (_TEMPLATES / "report.css").read_text()
+    js = (_TEMPLATES / "report.js").read_text()
+    from html import escape
+
+    return (html.replace("{{TITLE}}", escape(title))
+            .replace("{{CSS}}", css)
+            .replace("{{DATA}}", script_json(model))
+            .replace("{{JS}}", js.replace("</", "<\\/")))
+
+
+def _static_urls(out: Path, thumbs: bool) -> Urls:
+    out_abs = out.resolve()
+
+    def frame(i: int, run_dir: Path, rel: str) -> str:
+        return Path(os.path.relpath(run_dir.resolve() / rel, out_abs)).as_posix()
+
+    def thumb(i: int, run_dir: Path, rel: str) -> str:
+        if not thumbs:
+            return frame(i, run_dir, rel)
+        return f"thumbs/run{i}/{Path(rel).with_suffix('.jpg').as_posix()}"
+
+    return Urls(rollout="data/run{run}/rollouts/{label}/{slug}.js",
+                commit="data/run{run}/commits/{sha}.js", frame=frame, thumb=thumb)
+
+
+def _write(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def write_html_report(paths: Sequence[Path], out: Path | None = None) -> dict[str, Any]:
+    """Write the static page for run or sweep directories ``paths`` into ``out``.
+
+    Incremental: a rollout's file is rewritten only when its record is newer, a thumbnail only
+    when its frame is. Returns ``{"path", "runs", "rollouts", "thumbs", "seconds"}``."""
+    t0 = time.monotonic()
+    runs = discover_runs(paths)
+    if out is None:
+        out = runs[0] / "report" if len(runs) == 1 else Path("report")
+    out.mkdir(parents=True, exist_ok=True)
+    stamp = out / "data" / "FORMAT"
+    fresh = not stamp.is_file() or stamp.read_text().strip() != FORMAT
+    make = _thumbnailer()
+    urls = _static_urls(out, make is not None)
+    gits: dict[str, GitReader] = {}
+    model = build_model(runs, urls, "static", gits)
+    thumb_jobs: list[tuple[Path, Path]] = []
+    n_rollouts = 0
+    for i, (run_dir, run) in enumerate(zip(runs, model["runs"], strict=True)):
+        events = {(r.get("label"), r.get("case")): r for r in read_journal(run_dir)
+                  if r["event"] == "rollout"}
+        for label in run["evals"]:
+            for case in {c for (lab, c) in events if lab == label}:
+                slug = slug_of(str(case))
+                rec = record_path(run_dir, label, slug)
+                if rec is None:
+                    continue
+                dst = out / "data" / f"run{i}" / "rollouts" / label / f"{slug}.js"
+                if fresh or not dst.exists() or dst.stat().st_mtime < rec.stat().st_mtime:
+                    p = rollout_payload(run_dir, i, label, slug, urls, events[(label, case)])
+                    if p is None:
+                        continue
+                    _write(dst, jsonp(f"rollout:{i}:{label}:{slug}", p))
+                    if make is not None:
+                        thumb_jobs += [(run_dir / f["path"], out / f["thumb"])
+                                       for f in p["frames"]]
+                n_rollouts += 1
+        git = gits[str(run.get("harness") or
+                       ((_read_json(run_dir / "spec.json") or {}).get("harness") or {})
+                       .get("repo") or "")]
+        for n in run["nodes"]:
+            c = n["commit"]
+            if not c or not _SHA.match(c):
+                continue
+            dst = out / "data" / f"run{i}" / "commits" / f"{c}.js"
+            if fresh or not dst.exists():
+                _write(dst, jsonp(f"commit:{i}:{c}", commit_payload(git, c, n["git_parent"])))
+    made = _make_thumbs(thumb_jobs, make) if make is not None else 0
+    (out / "index.html").write_text(render_page(model))
+    _write(stamp, FORMAT + "\n")
+    return {"path": out / "index.html", "runs": len(runs), "rollouts": n_rollouts,
+            "thumbs": made, "seconds": round(time.monotonic() - t0, 2)}
+
+
+def _make_thumbs(jobs: list[tuple[Path, Path]], make: Callable[[Path, int], bytes]) -> int:
+    todo = [(s, d) for s, d in jobs if not d.exists() or d.stat().st_mtime < s.stat().st_mtime]
+    if not todo:
+        return 0
+
+    def one(job: tuple[Path, Path]) -> int:
+        src, dst = job
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            data = make(src, THUMB_PX)
+        except Exception:
+            data = src.read_bytes()  # not decodable here: the browser may still show it
+        tmp = dst.with_name(f".{dst.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+        tmp.write_bytes(data)
+        os.replace(tmp, dst)
+        return 1
+
+    with ThreadPoolExecutor(max_workers=min(8, os.cpu_count() or 1)) as pool:
+        return sum(pool.map(one, todo))
+
+
+def print_summary(result: dict[str, Any]) -> None:
+    from rich.console import Console
+
+    c = Console(highlight=False, soft_wrap=True)
+    c.print(f"wrote {result['path']} ({result['runs']} run(s), {result['rollouts']} rollouts, "
+            f"{result['thumbs']} new thumbnails, {result['seconds']} s); open it in a browser "
+            "(works offline, from file://)")
+
