@@ -121,6 +121,15 @@ def case_markdown(r: Rollout, sigs: list[str], frames: list[str]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _redacted(r: Rollout, red: Redactor) -> Rollout:
+    """``r`` with every text the harness or agent produced redacted."""
+    timeline = tuple(e.model_copy(update={
+        "text": red.text(e.text), "name": red.text(e.name) if e.name else e.name,
+        "arguments": red.json(e.arguments), "data": red.json(e.data)}) for e in r.timeline)
+    return r.model_copy(update={"timeline": timeline, "instruction": red.text(r.instruction),
+                                "error": red.text(r.error) if r.error else r.error})
+
+
 def build_evidence(evaluation: Evaluation, run_dir: Path, out: Path,
                    redactor: Redactor | None = None) -> dict[str, Any]:
     """Write the manifest for ``evaluation`` under ``out`` and return it (redacted, as written).
@@ -138,6 +147,7 @@ def build_evidence(evaluation: Evaluation, run_dir: Path, out: Path,
     for r in evaluation.rollouts:
         sigs = signatures(r)
         counts.update(s for s in sigs if s != "success")
+        r = _redacted(r, red)  # before the pages cut texts: a cut could split a secret
         linked = []
         for f in r.frames:
             src = Path(os.path.abspath(run_dir / f))

@@ -280,8 +280,8 @@ def _bound_events(timeline: tuple[TimelineEvent, ...], b: RecordBounds, cuts: di
     tail = max(0, b.max_events - 1 - head)
     dropped = n - head - tail
     note = TimelineEvent(t=timeline[head + dropped - 1].t, kind="note",
-                         text=f"hevo cut {dropped} timeline events here (the record keeps the "
-                         f"first {head} and the last {tail})")
+                         text=f"hevo cut {dropped} timeline events here (kept: the first {head} "
+                         f"and the last {tail})")
     kept = (*timeline[:head], note, *timeline[n - tail:]) if b.max_events > 0 else ()
     index = {i: i for i in range(head)}
     index.update({n - tail + j: head + 1 + j for j in range(tail)})

@@ -49,79 +49,111 @@ _PLACE_NAME = re.compile(r"_(?:FILE|FILES|PATH|PATHS|DIR|DIRS|SOCK|SOCKET|HOME)$
 #: shortest environment value treated as a secret (shorter values match too much ordinary text)
 MIN_SECRET_CHARS = 8
 
-_B = r"(?<![A-Za-z0-9_\-])"  # a token starts here: not in the middle of a longer word
-_E = r"(?![A-Za-z0-9_\-])"
-
-
 @dataclass(frozen=True)
 class _Rule:
-    """A known secret format: ``anchors`` are substrings one of which every match contains
-    (looked up first, in the lower-cased text when ``fold``), so most text skips the regex."""
+    """A known secret format. Every match contains one of ``anchors`` (and one of ``needs``,
+    when given), looked up first with ``in``, so most text never runs the regex. A ``fold``
+    rule is written in lower case and runs on the lower-cased text (case-insensitive patterns
+    are several times slower in ``re``); ``keep``: the first group is kept (a header, a name)."""
 
     name: str
     pattern: re.Pattern[str]
     anchors: tuple[str, ...]
+    needs: tuple[str, ...] = ()
     fold: bool = False
-    keep: int = 0  # number of leading groups kept (a header, a key name, a URL's user part)
+    keep: bool = False
+    #: the same pattern, case-insensitive, for the rare text whose lower-casing changes length
+    anycase: re.Pattern[str] | None = None
 
 
-def _rule(name: str, pattern: str, anchors: Iterable[str], *, fold: bool = False,
-          keep: int = 0) -> _Rule:
-    flags = re.IGNORECASE if fold else 0
-    return _Rule(name, re.compile(pattern, flags), tuple(anchors), fold, keep)
+def _rule(name: str, pattern: str, anchors: Iterable[str], *, needs: Iterable[str] = (),
+          fold: bool = False, keep: bool = False) -> _Rule:
+    return _Rule(name, re.compile(pattern), tuple(anchors), tuple(needs), fold, keep,
+                 re.compile(pattern, re.IGNORECASE) if fold else None)
 
 
-_SECRET_WORDS = (r"password|passwd|passphrase|secret|token(?!s|iz)|api[_\-]?key|apikey"
-                 r"|access[_\-]?key|private[_\-]?key|auth[_\-]?key|credentials?|session[_\-]?key")
+def _token(*prefixes: str) -> str:
+    """Literal prefixes of a token that starts a word. The boundary is a look-behind placed
+    after the literal: a pattern that starts with a literal lets ``re`` skip ahead to it."""
+    return "(?:" + "|".join(f"{re.escape(p)}(?<![A-Za-z0-9_\\-]{re.escape(p)})"
+                            for p in prefixes) + ")"
+
+
+#: words that make a NAME in NAME=value secret: (the literal a match starts with, the rest,
+#: the anchor: a substring every match holds, shared where that saves a scan of the text)
+_SECRET_WORDS = (("pass", r"(?:word|wd|phrase)", "pass"), ("secret", "", "secret"),
+                 ("token", r"(?!s|iz)", "token"), ("api", r"[_\-]?key", "key"),
+                 ("access", r"[_\-]?key", "key"), ("private", r"[_\-]?key", "key"),
+                 ("auth", r"[_\-]?key", "key"), ("credential", "", "credential"),
+                 ("session", r"[_\-]?key", "key"))
 # the value of a NAME=value pair: 8+ characters, at least one letter (``max_tokens: 20000``
-# stays), not itself a redaction
-_KV_VALUE = r"(?!\[REDACTED)(?=[^\s\"'`&,;<>(){}\[\]\\]*[A-Za-z])[^\s\"'`&,;<>(){}\[\]\\]{8,}"
+# stays), not already a redaction (lower case: fold rules see lower-cased text)
+_KV_VALUE = r"(?!\[redacted)(?=[^\s\"'`&,;<>(){}\[\]\\]*[a-z])[^\s\"'`&,;<>(){}\[\]\\]{8,}"
 
 RULES: tuple[_Rule, ...] = (
     _rule("private_key",
           r"-----BEGIN[A-Z0-9 ]*PRIVATE KEY(?: BLOCK)?-----[\s\S]*?"
           r"(?:-----END[A-Z0-9 ]*PRIVATE KEY(?: BLOCK)?-----|\Z)", ["-----BEGIN"]),
-    _rule("anthropic", _B + r"sk-ant-[A-Za-z0-9_\-]{20,}", ["sk-ant-"]),
-    _rule("openai", _B + r"sk-(?:proj-|svcacct-|admin-)?[A-Za-z0-9_\-]{20,}", ["sk-"]),
-    _rule("stripe", _B + r"[sr]k_(?:live|test)_[A-Za-z0-9]{16,}", ["k_live_", "k_test_"]),
-    _rule("github", _B + r"(?:gh[pousr]_[A-Za-z0-9]{30,}|github_pat_[A-Za-z0-9_]{30,})",
+    _rule("anthropic", _token("sk-ant-") + r"[A-Za-z0-9_\-]{20,}", ["sk-"]),
+    _rule("openai", _token("sk-") + r"(?:proj-|svcacct-|admin-)?[A-Za-z0-9_\-]{20,}", ["sk-"]),
+    _rule("stripe", _token("sk_live_", "sk_test_", "rk_live_", "rk_test_") + r"[A-Za-z0-9]{16,}",
+          ["k_live_", "k_test_"]),
+    _rule("github", _token("ghp_", "gho_", "ghu_", "ghs_", "ghr_") + r"[A-Za-z0-9]{30,}|"
+          + _token("github_pat_") + r"[A-Za-z0-9_]{30,}",
           ["ghp_", "gho_", "ghu_", "ghs_", "ghr_", "github_pat_"]),
-    _rule("gitlab", _B + r"glpat-[A-Za-z0-9_\-]{20,}", ["glpat-"]),
-    _rule("npm", _B + r"npm_[A-Za-z0-9]{36,}", ["npm_"]),
-    # an access key id, and a 40-character secret printed shortly after it
+    _rule("gitlab", _token("glpat-") + r"[A-Za-z0-9_\-]{20,}", ["glpat-"]),
+    _rule("npm", _token("npm_") + r"[A-Za-z0-9]{36,}", ["npm_"]),
+    # an access key id, and a 40-character secret printed shortly after it on the same line
     _rule("aws",
-          r"(?<![A-Z0-9])(?:AKIA|ASIA|ABIA|ACCA)[A-Z0-9]{16}(?![A-Z0-9])"
+          r"(?:AKIA|ASIA|ABIA|ACCA)(?<![A-Z0-9]....)[A-Z0-9]{16}(?![A-Z0-9])"
           r"(?:[^\n]{0,100}?(?<![A-Za-z0-9/+])[A-Za-z0-9/+]{40}(?![A-Za-z0-9/+=]))?",
-          ["AKIA", "ASIA", "ABIA", "ACCA"]),
+          ["IA", "ACCA"]),
     _rule("aws_secret",
           r"(aws[_\-.]?secret[_\-.]?(?:access[_\-.]?)?key\\?[\"']?\s*[:=]\s*\\?[\"']?)"
-          r"[A-Za-z0-9/+=]{40}", ["aws"], fold=True, keep=1),
-    _rule("google", _B + r"(?:AIza[0-9A-Za-z_\-]{35}|ya29\.[0-9A-Za-z_\-]{20,})", ["AIza", "ya29."]),
-    _rule("slack", _B + r"(?:xox[baprse]-[0-9A-Za-z\-]{10,}|xapp-[0-9A-Za-z\-]{10,})"
-          r"|hooks\.slack\.com/services/[A-Za-z0-9/]+", ["xox", "xapp-", "hooks.slack.com"]),
-    _rule("huggingface", _B + r"hf_[A-Za-z0-9]{30,}", ["hf_"]),
-    _rule("jwt", _B + r"eyJ[A-Za-z0-9_\-]{8,}\.eyJ[A-Za-z0-9_\-]{8,}\.[A-Za-z0-9_\-]{8,}", ["eyJ"]),
+          r"[a-z0-9/+=]{40}", ["aws"], fold=True, keep=True),
+    _rule("google", _token("AIza") + r"[0-9A-Za-z_\-]{35}|" + _token("ya29.")
+          + r"[0-9A-Za-z_\-]{20,}", ["AIza", "ya29."]),
+    _rule("slack", _token("xoxb-", "xoxa-", "xoxp-", "xoxr-", "xoxs-", "xoxe-", "xapp-")
+          + r"[0-9A-Za-z\-]{10,}|hooks\.slack\.com/services/[A-Za-z0-9/]+",
+          ["xox", "xapp-", "hooks.slack.com"]),
+    _rule("huggingface", _token("hf_") + r"[A-Za-z0-9]{30,}", ["hf_"]),
+    _rule("jwt", _token("eyJ") + r"[A-Za-z0-9_\-]{8,}\.eyJ[A-Za-z0-9_\-]{8,}\.[A-Za-z0-9_\-]{8,}",
+          ["eyJ"]),
     # Authorization: Bearer|Basic|token <credential>, in headers, dicts and JSON
     _rule("authorization",
-          r"(\b(?:proxy-)?authorization\\?[\"']?\s*[:=]\s*\\?[\"']?"
-          r"(?:(?:bearer|basic|token|digest|bot)\s+)?)(?!\[REDACTED)[^\s\"'`,;\\]{6,}",
-          ["authorization"], fold=True, keep=1),
-    _rule("bearer", r"(\bbearer\s+)(?!\[REDACTED)[A-Za-z0-9._~+/\-]{8,}=*", ["bearer"], fold=True,
-          keep=1),
+          r"(authorization\\?[\"']?\s*[:=]\s*\\?[\"']?(?:(?:bearer|basic|token|digest|bot)\s+)?)"
+          r"(?!\[redacted)[^\s\"'`,;\\]{6,}", ["authorization"], fold=True, keep=True),
+    _rule("bearer", r"(bearer(?<![a-z0-9_]bearer)\s+)(?!\[redacted)[a-z0-9._~+/\-]{8,}=*",
+          ["bearer"], fold=True, keep=True),
     # scheme://user:password@host
-    _rule("url_password", r"(\b[a-z][a-z0-9+.\-]*://[^:/?#@\s\"'<>]*:)(?!\[REDACTED)"
-          r"[^@/?#\s\"'<>]+(?=@)", ["://"], fold=True, keep=1),
+    _rule("url_password", r"(://[^:/?#@\s\"'<>]*:)(?!\[redacted)[^@/?#\s\"'<>]+(?=@)", ["://"],
+          needs=["@"], fold=True, keep=True),
     # ?token=...&password=... (query and fragment parameters)
     _rule("url_param",
           r"([?&#;](?:[a-z0-9_\-.]*(?:password|passwd|pwd|pass|token|secret|api[_\-]?key|apikey"
-          r"|auth|signature|sig|credential|session)[a-z0-9_\-.]*|key|code)=)(?!\[REDACTED)"
-          r"[^&#\s\"'<>]+", ["="], fold=True, keep=1),
-    # NAME=value, "name": "value", 'NAME': 'value' where the name says secret
-    _rule("assignment",
-          r"(\b[a-z0-9_.\-]*(?:" + _SECRET_WORDS + r")[a-z0-9_.\-]*\\?[\"']?\s*[:=]\s*\\?[\"']?)"
-          + _KV_VALUE,
-          ["pass", "secret", "token", "key", "credential"], fold=True, keep=1),
+          r"|auth|signature|sig|credential|session)[a-z0-9_\-.]*|key|code)=)(?!\[redacted)"
+          r"[^&#\s\"'<>]+", ["?"], needs=["="], fold=True, keep=True),
+    # NAME=value, "name": "value", 'NAME': 'value' where the name says secret (the match starts
+    # at the secret word, one rule per word so each starts with a literal; what precedes the
+    # word in the name is outside the match and stays)
+    *(_rule("assignment", r"(" + word + rest + r"[a-z0-9_.\-]*\\?[\"']?\s*[:=]\s*\\?[\"']?)"
+            + _KV_VALUE, [anchor], needs=[":", "="], fold=True, keep=True)
+      for word, rest, anchor in _SECRET_WORDS),
 )
+
+
+def _anchor_index(fold: bool) -> tuple[tuple[str, tuple[int, ...]], ...]:
+    index: dict[str, list[int]] = {}
+    for i, rule in enumerate(RULES):
+        if rule.fold == fold:
+            for a in rule.anchors:
+                index.setdefault(a, []).append(i)
+    return tuple((a, tuple(rules)) for a, rules in index.items())
+
+
+#: each anchor once, with the rules it may start (looked up in the text, or its lower case)
+_ANCHORS = _anchor_index(False)
+_FOLD_ANCHORS = _anchor_index(True)
 
 
 def is_secret_name(name: str) -> bool:
@@ -182,27 +214,41 @@ class Redactor:
 
     def text(self, s: str) -> str:
         """``s`` with every secret replaced; ``s`` itself (the same object) when it holds none."""
+        if len(s) < MIN_SECRET_CHARS:
+            return s
         out = s
         for form, label in self._forms:
             if form in out:
                 out = out.replace(form, f"{MARK}:{label}]")
-        low: str | None = None
-        for rule in RULES:
-            hay = out
-            if rule.fold:
-                if low is None:
-                    low = out.lower()
-                hay = low
-            if not any(a in hay for a in rule.anchors):
+        low = out.lower()
+        hits = {i for a, rules in _ANCHORS for i in rules if a in out}
+        hits.update(i for a, rules in _FOLD_ANCHORS for i in rules if a in low)
+        for i in sorted(hits):
+            rule = RULES[i]
+            if rule.needs and not any(c in (low if rule.fold else out) for c in rule.needs):
                 continue
-            repl = f"{MARK}:{rule.name}]"
-            if rule.keep:
-                new = rule.pattern.sub(lambda m, r=repl: m.group(1) + r, out)
-            else:
-                new = rule.pattern.sub(repl, out)
-            if new != out:
-                out, low = new, None
+            new = self._apply(rule, out, low if rule.fold else out)
+            if new is not out:
+                out = new
+                low = out.lower()
         return s if out == s else out
+
+    @staticmethod
+    def _apply(rule: _Rule, text: str, hay: str) -> str:
+        """``text`` with ``rule``'s matches replaced (the same object when none), matching on
+        ``hay`` (the text, or its lower-cased copy for a fold rule)."""
+        repl = f"{MARK}:{rule.name}]"
+        if rule.fold and len(hay) != len(text):  # lower() changed the length: spans differ
+            assert rule.anycase is not None
+            pattern, hay = rule.anycase, text
+        else:
+            pattern = rule.pattern
+        pieces: list[str] = []
+        pos = 0
+        for m in pattern.finditer(hay):
+            pieces += [text[pos:m.end(1) if rule.keep else m.start()], repl]
+            pos = m.end()
+        return "".join(pieces) + text[pos:] if pieces else text
 
     def __call__(self, obj: T) -> T:
         """``obj`` with every string in it redacted: a str, or dicts, lists and tuples of

@@ -27,9 +27,10 @@ def grip(close: bool) -> TimelineEvent:
 
 def rollout(*events: TimelineEvent, success: bool = False,
             exit_reason: ExitReason = ExitReason.done, seed: int = 0,
-            frames: tuple[str, ...] = ()) -> Rollout:
+            frames: tuple[str, ...] = (), error: str | None = None) -> Rollout:
     return Rollout(case=Case(task="lift", seed=seed), harness_commit="c" * 40, agent="fake",
-                   success=success, exit_reason=exit_reason, timeline=events, frames=frames)
+                   success=success, exit_reason=exit_reason, timeline=events, frames=frames,
+                   error=error)
 
 
 HELD = [grip(True), execute("block", 0.4)]
@@ -103,3 +104,35 @@ def test_build_evidence(tmp_path: Path) -> None:
     assert "![frame](../frames/lift__1/frame_000.png)" in page
     index = (out / "README.md").read_text()
     assert "1/3 successes" in index and "[lift:2](cases/lift__2.md)" in index
+
+
+def test_evidence_links_only_frames_inside_the_run_dir(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    (run / "rollouts").mkdir(parents=True)
+    outside = tmp_path / "spec.json"
+    outside.write_text('{"heldout": "secret cases"}')
+    (run / "rollouts" / "link.png").symlink_to(outside)
+    r = rollout(execute(), frames=("../spec.json", str(outside), "rollouts/link.png"))
+    m = build_evidence(Evaluation(harness_commit="c" * 40, case_set="train", rollouts=(r,)),
+                       run, tmp_path / "evidence")
+    assert m["cases"][0]["frames"] == []
+    assert "secret cases" not in "".join(
+        p.read_text() for p in (tmp_path / "evidence").rglob("*") if p.is_file())
+
+
+def test_evidence_is_redacted_even_from_an_unredacted_record(tmp_path: Path) -> None:
+    """Records are redacted when stored, but evidence may be built from an older one; a page
+    that keeps only an error's tail must not keep the tail of a secret either."""
+    from hevo.core.redact import Redactor
+
+    secret = "Zq8-" + "w7Xy" * 10
+    red = Redactor(env={"SERVICE_TOKEN": secret})
+    error = "boom: " + secret + "\n" + "x" * 2990  # the page keeps the error's last 3000 chars
+    call = TimelineEvent(t=0, kind="tool_call", name="env", arguments={"k": secret},
+                         text=f"SERVICE_TOKEN={secret}", data={"v": secret})
+    r = rollout(call, execute(), error=error)
+    build_evidence(Evaluation(harness_commit="c" * 40, case_set="train", rollouts=(r,)),
+                   tmp_path, tmp_path / "evidence", redactor=red)
+    text = "".join(p.read_text() for p in (tmp_path / "evidence").rglob("*") if p.is_file())
+    assert secret[:12] not in text and secret[-12:] not in text
+    assert "[REDACTED:env:SERVICE_TOKEN]" in text

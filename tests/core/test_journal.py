@@ -86,3 +86,20 @@ def test_atomic_write_keeps_the_old_file_when_writing_fails(tmp_path: Path,
     with pytest.raises(OSError, match="disk gone"):
         atomic_write(p, "new")
     assert p.read_text() == "old"
+
+
+def test_secrets_never_reach_the_journal(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("HEVO_TEST_DEPLOY_TOKEN", "v3ry-s3cret-deploy-value")
+    key = "sk-proj-" + "Ab1" * 16
+    j = Journal(tmp_path / "journal.jsonl")
+    rec = j.append("gate", passed=False,
+                   reasons=[f"tests failed: KeyError {key}", "env: HEVO_TEST_DEPLOY_TOKEN="
+                            "v3ry-s3cret-deploy-value"],
+                   detail={"output": ("printed", key)}, path=tmp_path)
+    j.close()
+    text = (tmp_path / "journal.jsonl").read_text()
+    assert key not in text and "v3ry-s3cret-deploy-value" not in text
+    assert rec["reasons"][0] == "tests failed: KeyError [REDACTED:openai]"
+    assert "[REDACTED:env:HEVO_TEST_DEPLOY_TOKEN]" in rec["reasons"][1]
+    # what append returns is what a reload reads
+    assert Journal(tmp_path / "journal.jsonl").records == [rec]
