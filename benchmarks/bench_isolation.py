@@ -33,11 +33,11 @@ from typing import Any
 def _round_trip(calls: int) -> dict[str, Any]:
     """The harness times its own Controls calls (inside the sandbox) and reports them."""
     import shutil
+    from importlib.resources import files
 
     from hevo.core.contracts import RolloutJob
     from hevo.core.models import Case
     from hevo.core.rollout import RolloutWorld, run_rollout
-    from importlib.resources import files
 
     os.environ.setdefault("HEVO_PLUGINS", "hevo.testing.plugin")
     root = Path(tempfile.mkdtemp(prefix="hevo-bench-iso-"))
@@ -116,11 +116,11 @@ def _inprocess(job: Any, w: Any) -> tuple[bool, float]:
 
 def _rollouts(n: int) -> dict[str, Any]:
     import shutil
+    from importlib.resources import files
 
     from hevo.core.contracts import RolloutJob
     from hevo.core.models import Case
     from hevo.core.rollout import RolloutWorld, run_rollout
-    from importlib.resources import files
 
     root = Path(tempfile.mkdtemp(prefix="hevo-bench-iso-"))
     tree = root / "trees" / "baseline01"
