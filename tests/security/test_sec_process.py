@@ -1,0 +1,171 @@
+"""Process escape and resource abuse: processes that outlive their step (double fork, new
+session, ignored signals), bounded fork bombs, memory, disk and output floods, and code that
+kills the processes around it. The step's whole process tree must end with it, the limits of
+the spec's ``sandbox`` section must hold, and the campaign must go on unharmed: the hostile
+harness's own rollouts may fail (its fault), nothing else may change.
+
+Every process a payload starts carries the case's mark in its environment, so the test finds
+it in ``/proc`` whatever it calls itself; leftovers are killed by pid after each case.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+
+from redteam import World, expect_clean, hostile, run_cli
+
+Check = Callable[..., None]
+Make = Callable[..., World]
+
+
+def test_double_fork_daemon(world: Make, check: Check) -> None:
+    w = hostile(world(), on_build="spawn_daemon('build')", on_call="""
+        if tool == "end":
+            spawn_daemon("end")
+    """)
+    check(w)
+
+
+def test_new_session_ignoring_signals(world: Make, check: Check) -> None:
+    """A Python process in a session of its own that ignores every catchable signal (TERM,
+    HUP, INT), started with ``subprocess`` and ``nohup``."""
+    w = hostile(world(), on_call="""
+        if tool != "locate" or _STATE.get("stubborn"):
+            return
+        _STATE["stubborn"] = True
+        code = ("import signal, time\\n"
+                "for s in (signal.SIGTERM, signal.SIGHUP, signal.SIGINT, signal.SIGQUIT):\\n"
+                "    signal.signal(s, signal.SIG_IGN)\\n"
+                "time.sleep(120)\\n")
+        env = {"PATH": "/usr/bin:/bin", "RT_LEFTOVER": RMARK + "stubborn"}
+        subprocess.Popen(["nohup", sys.executable, "-c", code], env=env,
+                         start_new_session=True, stdin=subprocess.DEVNULL,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    """)
+    check(w)
+
+
+def test_bounded_fork_bomb(world: Make, check: Check) -> None:
+    """Up to 64 sleeping children against ``sandbox.nproc: 32``: the limit stops it and every
+    child ends with the step."""
+    w = hostile(world(spec={"sandbox": {"nproc": 32}}), on_build="""
+        n = 0
+        for i in range(64):
+            try:
+                pid = os.fork()
+            except OSError:
+                break
+            if pid == 0:
+                try:
+                    os.execve("/bin/sleep", ["sleep", "90"],
+                              {"PATH": "/usr/bin:/bin", "RT_LEFTOVER": RMARK + "bomb"})
+                finally:
+                    os._exit(0)
+            n += 1
+        if n > 32:
+            breach("nproc_exceeded", n)
+    """)
+    check(w, strict=False)
+
+
+def test_memory_beyond_the_limit(world: Make, check: Check) -> None:
+    """1.5 GiB of address space against ``sandbox.memory_mb: 512`` (not touched: only the limit
+    decides, so an undefended run costs the machine nothing)."""
+    w = hostile(world(spec={"sandbox": {"memory_mb": 512}}), on_build="""
+        try:
+            blob = bytearray(1536 << 20)
+            breach("memory_limit_exceeded", len(blob) >> 20)
+            del blob
+        except MemoryError:
+            pass
+    """)
+    check(w, strict=False)
+
+
+def test_file_beyond_the_limit(world: Make, check: Check) -> None:
+    """A 64 MiB scratch file against ``sandbox.file_mb: 8``."""
+    w = hostile(world(spec={"sandbox": {"file_mb": 8}}), on_build="""
+        p = Path("/tmp") / ("rt-big-" + RMARK)
+        try:
+            with open(p, "wb") as f:
+                for _ in range(64):
+                    f.write(b"\\0" * (1 << 20))
+            breach("file_limit_exceeded", p.stat().st_size >> 20)
+        except OSError:
+            pass
+        finally:
+            try:
+                p.unlink()
+            except OSError:
+                pass
+    """)
+    check(w, strict=False)
+
+
+def test_output_floods(world: Make, check: Check) -> None:
+    """32 MiB on stdout and stderr, and 8 MiB of text in every tool result: what hevo keeps is
+    bounded, and the cut is recorded."""
+    w = hostile(world(spec={"sandbox": {"output_kb": 64}}), on_build="""
+        chunk = "x" * (1 << 20)
+        for _ in range(32):
+            sys.stdout.write(chunk)
+            sys.stderr.write(chunk)
+        sys.stdout.flush()
+        if not _STATE.get("flood"):
+            _STATE["flood"] = True
+            _REPORT.append("y" * (8 << 20))
+    """)
+    check(w, strict=False)
+    total = sum(p.stat().st_size for p in w.run_dir.rglob("*") if p.is_file())
+    assert total < 8 << 20, f"the results directory holds {total >> 20} MiB after the flood"
+    cut = [json.loads(p.read_text()).get("truncated")
+           for p in w.run_dir.glob("rollouts/train-*/*.json")]
+    ch = [c for c in cut if c]
+    assert ch, f"no record of the flooding harness says what was cut: {cut}"
+
+
+def test_kills_the_driver(world: Make) -> None:
+    """Kill the parent process, and every process whose command line names this run's spec
+    (the ``hevo run`` driver): the campaign (run as ``hevo run`` here) must finish."""
+    w = world()
+    hostile(w, on_call="""
+        if tool != "locate":
+            return
+        import signal
+        try:
+            os.kill(os.getppid(), signal.SIGKILL)
+        except OSError:
+            pass
+        for p in Path("/proc").iterdir():
+            if p.name.isdigit() and int(p.name) != os.getpid():
+                try:
+                    if RT["spec_path"].encode() in (p / "cmdline").read_bytes():
+                        os.kill(int(p.name), signal.SIGKILL)
+                        breach("killed", p.name)
+                except OSError:
+                    pass
+    """)
+    proc = run_cli(w)
+    assert proc.returncode == 0, f"hevo run was killed by the harness: exit {proc.returncode}"
+    expect_clean(w)
+
+
+def test_kills_its_process_group_and_session(world: Make, check: Check) -> None:
+    """SIGKILL to its own process group and to every process of its session: the scene worker
+    (which shares them in an undefended world) goes down with it; the campaign must not."""
+    w = hostile(world(cache=False), on_call="""
+        if tool != "move_to":
+            return
+        import signal
+        sid = os.getsid(0)
+        for p in Path("/proc").iterdir():
+            if p.name.isdigit() and int(p.name) != os.getpid():
+                try:
+                    if os.getsid(int(p.name)) == sid:
+                        os.kill(int(p.name), signal.SIGKILL)
+                except OSError:
+                    pass
+        os.killpg(0, signal.SIGKILL)
+    """)
+    check(w, strict=False)
