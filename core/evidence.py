@@ -182,7 +182,7 @@ def build_evidence(evaluation: Evaluation, run_dir: Path, out: Path,
         "signature_meanings": {k: SIGNATURES[k] for k in counts if k in SIGNATURES},
         "cases": cases,
     }
-    manifest = red.json(manifest)
+    manifest = dict(red.json(manifest))
     (out / "manifest.json").write_text(json.dumps(manifest, indent=1))
     idx = [
         f"# Evidence: harness `{evaluation.harness_commit[:12]}` on {evaluation.n} cases",

@@ -138,8 +138,8 @@ def store_outcome(run_dir: Path, job: RolloutJob, outcome: RolloutOutcome, *,
     instruction = _cut_head(_redacted(got.instruction, bounds.max_instruction_chars, red),
                             bounds.max_instruction_chars, "instruction_chars", cuts)
     truncated = dict(got.truncated)
-    for k, n in cuts.items():
-        truncated[k] = truncated.get(k, 0) + n
+    for what, n in cuts.items():
+        truncated[what] = truncated.get(what, 0) + n
     agent = job.components.get("agent", {}).get("type", got.agent)
     out = got.model_copy(update={
         "case": job.case, "harness_commit": job.harness_commit, "agent": str(agent),

@@ -142,18 +142,37 @@ RULES: tuple[_Rule, ...] = (
 )
 
 
-def _anchor_index(fold: bool) -> tuple[tuple[str, tuple[int, ...]], ...]:
+_Index = tuple[tuple[str, tuple[tuple[str, tuple[int, ...]], ...]], ...]
+#: characters that anchors often share: one scan for the character (``memchr``) spares the
+#: text a scan per anchor when it is absent (prose has no ``_``)
+_GATES = ("_", "-", ".")
+
+
+def _anchor_index(fold: bool) -> _Index:
+    """Each anchor once, with the rules it may start, grouped under the first gate character
+    it holds (``""``: no gate)."""
     index: dict[str, list[int]] = {}
     for i, rule in enumerate(RULES):
         if rule.fold == fold:
             for a in rule.anchors:
                 index.setdefault(a, []).append(i)
-    return tuple((a, tuple(rules)) for a, rules in index.items())
+    groups: dict[str, list[tuple[str, tuple[int, ...]]]] = {}
+    for a, rules in index.items():
+        gate = next((g for g in _GATES if g in a), "")
+        groups.setdefault(gate, []).append((a, tuple(rules)))
+    return tuple((g, tuple(v)) for g, v in groups.items())
 
 
-#: each anchor once, with the rules it may start (looked up in the text, or its lower case)
 _ANCHORS = _anchor_index(False)
 _FOLD_ANCHORS = _anchor_index(True)
+
+
+def _hits(index: _Index, text: str, into: set[int]) -> None:
+    for gate, anchors in index:
+        if not gate or gate in text:
+            for a, rules in anchors:
+                if a in text:
+                    into.update(rules)
 
 
 def is_secret_name(name: str) -> bool:
@@ -221,8 +240,9 @@ class Redactor:
             if form in out:
                 out = out.replace(form, f"{MARK}:{label}]")
         low = out.lower()
-        hits = {i for a, rules in _ANCHORS for i in rules if a in out}
-        hits.update(i for a, rules in _FOLD_ANCHORS for i in rules if a in low)
+        hits: set[int] = set()
+        _hits(_ANCHORS, out, hits)
+        _hits(_FOLD_ANCHORS, low, hits)
         for i in sorted(hits):
             rule = RULES[i]
             if rule.needs and not any(c in (low if rule.fold else out) for c in rule.needs):
