@@ -38,6 +38,11 @@ class ResumeError(HevoError):
     """An existing run directory cannot be resumed with this spec."""
 
 
+class SandboxError(HevoError):
+    """Untrusted code cannot be run as the spec asks: no working sandbox here, or one that could
+    not start. The message names the fix (install bubblewrap, or ``sandbox: {mode: off}``)."""
+
+
 class BudgetExceeded(HevoError):
     """The campaign stopped cleanly because its budget would be exceeded."""
 
