@@ -48,6 +48,10 @@ SECRET_NAME = re.compile(
 _PLACE_NAME = re.compile(r"_(?:FILE|FILES|PATH|PATHS|DIR|DIRS|SOCK|SOCKET|HOME)$", re.IGNORECASE)
 #: shortest environment value treated as a secret (shorter values match too much ordinary text)
 MIN_SECRET_CHARS = 8
+#: the prefix of tokens hevo mints (an MCP endpoint's bearer token): redacted in any process,
+#: registered or not, so mint them as ``TOKEN_PREFIX + secrets.token_urlsafe(32)``
+TOKEN_PREFIX = "hevo_tok_"
+
 
 @dataclass(frozen=True)
 class _Rule:
@@ -116,6 +120,7 @@ RULES: tuple[_Rule, ...] = (
     _rule("slack", _token("xoxb-", "xoxa-", "xoxp-", "xoxr-", "xoxs-", "xoxe-", "xapp-")
           + r"[0-9A-Za-z\-]{10,}|hooks\.slack\.com/services/[A-Za-z0-9/]+",
           ["xox", "xapp-", "hooks.slack.com"]),
+    _rule("hevo", _token(TOKEN_PREFIX) + r"[A-Za-z0-9_\-]{16,}", [TOKEN_PREFIX]),
     _rule("huggingface", _token("hf_") + r"[A-Za-z0-9]{30,}", ["hf_"]),
     _rule("jwt", _token("eyJ") + r"[A-Za-z0-9_\-]{8,}\.eyJ[A-Za-z0-9_\-]{8,}\.[A-Za-z0-9_\-]{8,}",
           ["eyJ"]),
@@ -323,14 +328,23 @@ def default() -> Redactor:
 
 
 def register_secret(value: str, label: str = "token") -> None:
-    """Redact ``value`` from everything this process writes from now on (for secrets hevo holds
-    outside the environment, such as a rollout's MCP bearer token)."""
+    """Redact ``value`` from everything this process writes from now on (a secret hevo holds
+    outside the environment). Only this process knows it: a token minted in a worker and
+    written by the driver is found by its :data:`TOKEN_PREFIX` instead."""
     global _DEFAULT
     if len(value) < MIN_SECRET_CHARS:
         return
     with _LOCK:
         if value not in _REGISTERED:
             _REGISTERED[value] = label
+            _DEFAULT = None
+
+def forget_secret(value: str) -> None:
+    """Stop redacting a value given to :func:`register_secret` (its rollout is over; keeps the
+    list, which every text is searched for, from growing with every rollout)."""
+    global _DEFAULT
+    with _LOCK:
+        if _REGISTERED.pop(value, None) is not None:
             _DEFAULT = None
 
 
@@ -342,3 +356,4 @@ def redact(obj: T) -> T:
 def redact_json(obj: Any) -> Any:
     """Like :func:`redact`; values that are not JSON types become redacted strings."""
     return default().json(obj)
+

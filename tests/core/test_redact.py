@@ -190,6 +190,7 @@ def test_default_redactor_follows_the_environment(monkeypatch: pytest.MonkeyPatc
         "first-secret-value [REDACTED:env:HEVO_TEST_SECRET_TOKEN]")
     redact_mod.register_secret("minted-bearer-token-42", "mcp_token")
     assert redact_mod.redact("minted-bearer-token-42") == "[REDACTED:mcp_token]"
+    redact_mod.forget_secret("minted-bearer-token-42")
 
 
 # ---------------------------------------------------------------------------- end to end
@@ -289,3 +290,17 @@ def test_text_whose_lower_case_changes_length_is_still_redacted() -> None:
     out = NONE.text(text)
     assert "abcdefghijklmnop" not in out and "zzzzzzzz" not in out
     assert out.startswith("İstanbul Authorization: Bearer [REDACTED:")
+
+
+def test_tokens_hevo_mints_are_redacted_without_registration() -> None:
+    import secrets as pysecrets
+
+    token = redact_mod.TOKEN_PREFIX + pysecrets.token_urlsafe(32)
+    assert NONE.text(f"Bearer-less log: {token} end") == "Bearer-less log: [REDACTED:hevo] end"
+
+
+def test_forgotten_secrets_are_no_longer_searched_for() -> None:
+    redact_mod.register_secret("short-lived-rollout-token", "mcp_token")
+    assert redact_mod.redact("short-lived-rollout-token") == "[REDACTED:mcp_token]"
+    redact_mod.forget_secret("short-lived-rollout-token")
+    assert redact_mod.redact("short-lived-rollout-token") == "short-lived-rollout-token"
