@@ -102,7 +102,8 @@ def store_outcome(run_dir: Path, job: RolloutJob, outcome: RolloutOutcome, *,
         job: the driver's own job for this rollout: the source of the record's provenance.
         outcome: what the worker returned (``outcome.rollout.frames`` is ignored).
         bounds: output bounds (see :class:`RecordBounds`).
-        cache_key: set when ``outcome`` comes from the cache.
+        cache_key: set when ``outcome`` comes from the cache (its rollout may then come from
+            another commit of the same tree: it is recorded under ``job.harness_commit``).
         redactor: default: the process's (:func:`hevo.core.redact.default`).
     """
     record = Path(job.record_path)
@@ -110,13 +111,17 @@ def store_outcome(run_dir: Path, job: RolloutJob, outcome: RolloutOutcome, *,
     red = redactor or default()
     got = outcome.rollout
     cuts: dict[str, int] = {}
-    if got.case != job.case or got.harness_commit != job.harness_commit:
+    # a cache entry is a rollout of this tree and case under any commit (load_cached checked
+    # its tree and case); a worker's result must be of this very job
+    same_run = (got.tree == job.tree != "" if cache_key is not None
+                else got.harness_commit == job.harness_commit)
+    if got.case != job.case or not same_run:
         # an executor bug: never let a result count for a job it was not run for
         got = Rollout(case=job.case, harness_commit=job.harness_commit, agent="", success=False,
                       exit_reason=ExitReason.infra_error, attempts=got.attempts, wall_s=got.wall_s,
                       error=f"the worker returned a rollout of {got.case.key} under "
-                      f"{got.harness_commit[:12]} for the job {job.case.key} under "
-                      f"{job.harness_commit[:12]}")
+                      f"{got.harness_commit[:12]} (tree {got.tree[:12]}) for the job "
+                      f"{job.case.key} under {job.harness_commit[:12]} (tree {job.tree[:12]})")
         frames: tuple[FrameBlob, ...] = ()
     else:
         frames = outcome.frames

@@ -225,8 +225,8 @@ def test_frames_follow_their_events_through_the_event_cut(tmp_path: Path) -> Non
 def test_frames_are_bounded_checked_and_replace_an_earlier_attempts(tmp_path: Path) -> None:
     r = rollout(*(call(i) for i in range(10)))
     store(tmp_path, r, tuple(FrameBlob(i, PNG) for i in range(10)))
-    frames = tuple(FrameBlob(i, PNG) for i in range(6)) + (
-        FrameBlob(7, b"<html>not an image</html>"), FrameBlob(8, PNG + b"z" * 100))
+    frames = (*(FrameBlob(i, PNG) for i in range(6)),
+              FrameBlob(7, b"<html>not an image</html>"), FrameBlob(8, PNG + b"z" * 100))
     out = store(tmp_path, r, frames, bounds=RecordBounds(max_frame_bytes=64), max_frames=3)
     assert out.truncated == {"frames_invalid": 1, "frames_oversize": 1, "frames": 3}
     assert [e.t for e in out.timeline if e.images] == [0.0, 2.0, 5.0]  # first and last kept
@@ -342,6 +342,22 @@ def test_store_cached_refuses_frames_it_cannot_read(tmp_path: Path) -> None:
 
 
 def test_no_temporary_files_are_left(tmp_path: Path) -> None:
-    cache, _ = cached_run(tmp_path)
+    cached_run(tmp_path)
     names = [p.name for p in tmp_path.rglob("*")]
     assert not [n for n in names if n.endswith(".tmp")]
+
+
+def test_a_cache_hit_from_another_commit_of_the_same_tree_is_recorded_under_this_one(
+        tmp_path: Path) -> None:
+    cache, _ = cached_run(tmp_path)
+    hit = load_cached(cache, key(), tree=TREE, case=CASE)
+    assert hit is not None
+    moved = RolloutOutcome(hit.rollout.model_copy(update={"harness_commit": "d" * 40}), hit.frames)
+    out = store_outcome(tmp_path / "new", job(tmp_path / "new"), moved, cache_key=key(),
+                        redactor=NO_SECRETS)
+    assert out.success and out.harness_commit == COMMIT and out.cached
+    # but never one of another tree, even from the cache
+    other = RolloutOutcome(hit.rollout.model_copy(update={"tree": "e" * 40}), hit.frames)
+    bad = store_outcome(tmp_path / "new", job(tmp_path / "new"), other, cache_key=key(),
+                        redactor=NO_SECRETS)
+    assert not bad.success and bad.exit_reason == ExitReason.infra_error
