@@ -38,6 +38,8 @@ if TYPE_CHECKING:
         ResumeError,
         SpecError,
     )
+    from .gate import is_protected
+    from .harness import git
     from .hookspecs import hookimpl
     from .models import (
         Case,
@@ -100,7 +102,9 @@ _WHERE = {
     "ToolResult": "tools",
     "Toolbox": "tools",
     "Usage": "models",
+    "git": "harness",
     "hookimpl": "hookspecs",
+    "is_protected": "gate",
 }
 
 
@@ -162,5 +166,7 @@ __all__ = [
     "ToolResult",
     "Toolbox",
     "Usage",
+    "git",
     "hookimpl",
+    "is_protected",
 ]

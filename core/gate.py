@@ -1,175 +1,347 @@
-"""The gate: what a challenger must satisfy before it is evaluated.
+"""The gate: what a challenger commit must satisfy before it is evaluated.
 
-Exactly one non-empty commit on top of the champion, no protected path touched, a valid
-manifest whose tools load, and the harness's own tests passing in the challenger's worktree.
+The gate judges the commit, never a worktree: exactly one non-empty commit on top of the
+champion, no protected path or key touched, a tree hevo will export (no links, submodules,
+``.git`` or ``..`` names, bounded sizes), a valid manifest whose paths stay inside the tree and
+keep the champion's tests where they were, no new file that changes how pytest collects, and
+then, in the sandbox, on the exported tree only: the tools load and build
+(``python -m hevo.core.harness_host --check``) and the harness's own tests pass. The commit's
+code never runs in hevo's process.
 """
 
 from __future__ import annotations
 
 import fnmatch
-import os
-import subprocess
-import sys
+import json
+import re
 import time
-from pathlib import Path
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path, PurePosixPath
+from typing import TYPE_CHECKING, Any
 
 from .errors import HarnessError
-from .harness import MANIFEST, HarnessRepo, load_manifest
+from .harness import (
+    MANIFEST,
+    ExportedTree,
+    HarnessRepo,
+    TreeLimits,
+    TreeRejected,
+    export_tree,
+    load_manifest,
+    safe_relpath,
+    safe_yaml,
+)
 from .models import GateCheck, GateResult
+
+if TYPE_CHECKING:
+    from .sandbox import SandboxPolicy
+    from .spec import GateSection
 
 #: always protected, whatever the spec says: hevo's own files inside a harness repository
 ALWAYS_PROTECTED = (".hevo/**",)
 
+#: files that change how pytest finds and runs tests, at the root or in any folder above the
+#: tests folder; a challenger may add, change or delete them only where ``gate.allow_root_files``
+#: lists them
+PYTEST_FILES = ("conftest.py", "pytest.ini", ".pytest.ini", "pytest.toml", ".pytest.toml",
+                "tox.ini", "setup.cfg", "pyproject.toml")
 
-def is_protected(path: str, patterns: tuple[str, ...]) -> str | None:
-    """The pattern ``path`` matches, if any. A pattern matches the path itself, or everything
-    under it when it names a folder (``tests`` protects ``tests/x.py``). Patterns of the form
-    ``file.yaml:key.path`` protect one key of a YAML file (checked by :func:`check`)."""
+#: limit on the load check (import + build_tools: heavy imports such as robosuite take a while)
+LOAD_TIMEOUT_S = 120.0
+
+#: where the export is bound inside the sandbox
+SANDBOX_ROOT = "/harness"
+
+
+def _path_hit(path: str, pattern: str) -> bool:
+    p = pattern.rstrip("/")
+    return fnmatch.fnmatchcase(path, p) or path.startswith(p + "/") \
+        or fnmatch.fnmatchcase(path, p + "/**")
+
+
+def _keys_overlap(a: str, b: str) -> bool:
+    return a == b or a.startswith(b + ".") or b.startswith(a + ".") or not a or not b
+
+
+def is_protected(path: str, patterns: tuple[str, ...] | list[str], key: str | None = None
+                 ) -> str | None:
+    """The pattern that protects ``path``, if any: the one implementation of the rule, used by
+    the gate and by every optimizer that checks a change before making it.
+
+    A pattern matches the path itself, or everything under it when it names a folder
+    (``tests`` protects ``tests/x.py``); globs are fnmatch's (``*`` crosses ``/``). A pattern
+    ``file.yaml:a.b`` protects one key of a YAML file: it matches only when ``key`` (the dotted
+    key a change edits in that file) is the protected key, inside it or above it; without a
+    ``key`` it does not match (the gate compares the key's value instead, see
+    :func:`protected_keys`). ``.hevo/**`` is always protected."""
+    pat: str
     for pat in (*ALWAYS_PROTECTED, *patterns):
-        p = pat.rstrip("/")
-        if fnmatch.fnmatchcase(path, p) or path.startswith(p + "/") \
-                or fnmatch.fnmatchcase(path, p + "/**"):
+        file_pat, sep, key_pat = pat.partition(":")
+        if not _path_hit(path, file_pat):
+            continue
+        if not sep:
+            return pat
+        if key is not None and _keys_overlap(key, key_pat):
             return pat
     return None
 
 
-def check(repo: HarnessRepo, champion: str, worktree: Path, protected: tuple[str, ...],
-          run_tests: bool = True, test_timeout_s: float = 300) -> GateResult:
-    """Check the commit at HEAD of ``worktree`` against ``champion``."""
-    t0 = time.monotonic()
-    failures: list[GateCheck] = []
-    reasons: list[str] = []
-
-    def done(changed: tuple[str, ...] = (), out: str = "") -> GateResult:
-        return GateResult(passed=not failures, failures=tuple(failures), reasons=tuple(reasons),
-                          changed_paths=changed, tests_output=out[-6000:],
-                          wall_s=round(time.monotonic() - t0, 3))
-
-    if repo.is_dirty(worktree):
-        # uncommitted edits are not part of the challenger; say so, it is a common slip
-        reasons.append("the worktree has uncommitted changes; they are ignored (commit them)")
-    head = repo.head_of(worktree)
-    if head == champion:
-        failures.append("no_commit")
-        reasons.append("no commit on top of the champion: make exactly one commit")
-        return done()
-    parents = repo.parents(head)
-    if not repo.is_ancestor(champion, head):
-        failures.append("not_one_commit")
-        reasons.append(f"HEAD {head[:12]} does not descend from the champion {champion[:12]}: "
-                       "commit on top of the champion")
-        return done()
-    n = repo.count_between(champion, head)
-    if n != 1 or parents != [champion]:
-        failures.append("not_one_commit")
-        reasons.append(f"{n} commits on top of the champion (parents {','.join(p[:12] for p in parents)}); "
-                       "squash them into exactly one commit whose parent is the champion")
-        return done()
-    changed = tuple(repo.changed_paths(champion, head))
-    if not changed:
-        failures.append("empty_commit")
-        reasons.append("the commit changes nothing")
-        return done()
-    path_pats = tuple(p for p in protected if ":" not in p)
-    key_pats = tuple(p for p in protected if ":" in p)
-    hits = [(p, pat) for p in changed if (pat := is_protected(p, path_pats))]
-    hits += _protected_keys(repo, champion, head, changed, key_pats)
-    if hits:
-        failures.append("protected_path")
-        reasons.append("touches protected path(s): " + ", ".join(f"{p} (protected by {pat!r})"
-                                                                  for p, pat in hits))
-    # manifest and tools must load from a clean tree at that commit
+def _yaml_value(data: bytes | None, keypath: str, where: str) -> object:
+    if data is None:
+        return None
     try:
-        manifest = load_manifest(worktree)
-    except HarnessError as e:
-        failures.append("invalid_manifest")
-        reasons.append(str(e))
-        return done(changed)
-    load = _load_tools(worktree)
-    if load:
-        failures.append("invalid_manifest")
-        reasons.append(f"{MANIFEST}: the tools module does not load: {load}")
-        return done(changed)
-    out = ""
-    if run_tests and manifest.tests:
-        ok, out, timed_out = _run_tests(worktree, manifest.tests, test_timeout_s)
-        if timed_out:
-            failures.append("tests_timeout")
-            reasons.append(f"the harness's tests did not finish within {test_timeout_s:g} s")
-        elif not ok:
-            failures.append("tests_failed")
-            tail = "\n".join(out.strip().splitlines()[-15:])
-            reasons.append(f"the harness's tests failed:\n{tail}")
-    return done(changed, out)
+        cur: object = safe_yaml(data, where)
+    except HarnessError:
+        return "(unparseable)"
+    for k in keypath.split(".") if keypath else []:
+        cur = cur.get(k) if isinstance(cur, dict) else None
+    return cur
 
 
-def _protected_keys(repo: HarnessRepo, champion: str, head: str, changed: tuple[str, ...],
-                    patterns: tuple[str, ...]) -> list[tuple[str, str]]:
-    """``file.yaml:a.b`` protects one key of a YAML file (``harness.yaml:guide.pick``)."""
-    import yaml
-
-    from .harness import git
-
+def protected_keys(repo: HarnessRepo, champion: str, commit: str, changed: tuple[str, ...],
+                   patterns: tuple[str, ...], max_bytes: int) -> list[tuple[str, str]]:
+    """``file.yaml:a.b`` patterns whose key's value differs between the champion and the
+    commit, as (what, pattern) pairs; a file over ``max_bytes`` counts as changed."""
     out = []
     for pat in patterns:
-        fname, _, keypath = pat.partition(":")
-        if fname not in changed:
+        file_pat, sep, keypath = pat.partition(":")
+        if not sep:
             continue
-
-        def value(rev: str, fname: str = fname, keypath: str = keypath) -> object:
-            text = git(repo.path, "show", f"{rev}:{fname}", check=False)
-            try:
-                cur: object = yaml.safe_load(text) if text else None
-            except yaml.YAMLError:
-                return "(unparseable)"
-            for k in keypath.split(".") if keypath else []:
-                cur = cur.get(k) if isinstance(cur, dict) else None
-            return cur
-
-        if value(champion) != value(head):
-            out.append((f"{fname} key {keypath}", pat))
+        for path in changed:
+            if not _path_hit(path, file_pat):
+                continue
+            old = _yaml_value(repo.blob(champion, path, max_bytes), keypath, path)
+            new_blob = repo.blob(commit, path, max_bytes)
+            new = _yaml_value(new_blob, keypath, path)
+            if old != new or (new_blob is None and old is not None):
+                out.append((f"{path} key {keypath}", pat))
     return out
 
 
-_LOAD_SNIPPET = """
-import sys
-from pathlib import Path
-from hevo.core.harness import LoadedHarness
-h = LoadedHarness(Path(sys.argv[1]))
-"""
+@dataclass
+class _Verdict:
+    failures: list[GateCheck]
+    reasons: list[str]
+
+    def fail(self, kind: GateCheck, reason: str) -> None:
+        if kind not in self.failures:
+            self.failures.append(kind)
+        self.reasons.append(reason)
 
 
-def _load_tools(worktree: Path) -> str | None:
-    proc = subprocess.run([sys.executable, "-c", _LOAD_SNIPPET, str(worktree)],
-                          capture_output=True, text=True, timeout=120, cwd=worktree)
-    if proc.returncode == 0:
+def check(repo: HarnessRepo, champion: str, commit: str, protected: tuple[str, ...], *,
+          gate_cfg: GateSection, sandbox: SandboxPolicy | Mapping[str, Any], exports_root: Path,
+          uncommitted: Sequence[str] = ()) -> GateResult:
+    """Judge ``commit`` (already in ``repo``, e.g. from :meth:`Workspace.head`) as a challenger
+    to ``champion``.
+
+    Called by the loop after each proposal attempt. Static checks first (commit shape,
+    protected paths and keys, the exported tree, the manifest, pytest's collection files);
+    only a commit that passes them all runs anything, in the sandbox (a ``SandboxPolicy``, or
+    the spec's ``sandbox`` section as a dict), on its export under ``exports_root`` (bound
+    read-only at /harness). ``uncommitted`` (:meth:`Workspace.uncommitted`) is only noted in
+    the reasons: it is never judged. Raises only for hevo's own trouble (git, the sandbox
+    unable to start); everything about the commit is a failed check with a reason."""
+    t0 = time.monotonic()
+    v = _Verdict([], [])
+    policy = _policy(sandbox)
+
+    def done(changed: tuple[str, ...] = (), out: str = "") -> GateResult:
+        notes = [] if not uncommitted else [
+            f"the workspace has {len(uncommitted)} uncommitted change(s) ("
+            + ", ".join(u[3:] for u in uncommitted[:5]) + (", ..." if len(uncommitted) > 5
+                                                            else "")
+            + "); they are ignored: only the commit is judged (commit them)"]
+        return GateResult(passed=not v.failures, failures=tuple(v.failures),
+                          reasons=(*v.reasons, *notes), changed_paths=changed,
+                          tests_output=out[-6000:], wall_s=round(time.monotonic() - t0, 3))
+
+    # ---- the commit's shape
+    if commit == champion:
+        v.fail("no_commit", "no commit on top of the champion: make exactly one commit")
+        return done()
+    if not repo.has_commit(commit):
+        v.fail("no_commit", f"{commit[:40]!r} is not a commit of the harness repository")
+        return done()
+    parents = repo.parents(commit)
+    if parents != [champion]:
+        if not repo.is_ancestor(champion, commit):
+            v.fail("not_one_commit", f"the commit {commit[:12]} does not descend from the "
+                   f"champion {champion[:12]}: commit on top of the champion")
+        else:
+            n = repo.count_between(champion, commit)
+            v.fail("not_one_commit", f"{n} commits on top of the champion (parents "
+                   f"{','.join(p[:12] for p in parents)}); squash them into exactly one commit "
+                   "whose parent is the champion")
+        return done()
+    changed = tuple(repo.changed_paths(champion, commit))
+    if not changed:
+        v.fail("empty_commit", "the commit changes nothing")
+        return done()
+    limits = TreeLimits.of(gate_cfg)
+
+    # ---- protected paths and keys
+    hits = [(p, pat) for p in changed if (pat := is_protected(p, protected))]
+    hits += protected_keys(repo, champion, commit, changed, protected,
+                           limits.max_file_kb * 1024)
+    if hits:
+        v.fail("protected_path", "touches protected path(s): " + ", ".join(
+            f"{p} (protected by {pat!r})" for p, pat in hits))
+
+    # ---- the tree, exported from the object database
+    try:
+        export = export_tree(repo, commit, exports_root, limits)
+    except TreeRejected as e:
+        v.fail("unsafe_tree", str(e) + "; fix: commit plain files only, inside the harness")
+        return done(changed)
+
+    # ---- the manifest, read from the export
+    try:
+        manifest = load_manifest(export.path)
+    except HarnessError as e:
+        msg = str(e).replace(str(export.path / MANIFEST), f"{MANIFEST} at {commit[:12]}")
+        v.fail("invalid_manifest", msg.replace(str(export.path), commit[:12]))
+        return done(changed)
+    before = _champion_tests(repo, champion, limits.max_file_kb * 1024)
+    if before is not None and manifest.tests != before:
+        what = "drops" if manifest.tests is None else f"moves them to {manifest.tests!r}"
+        v.fail("tests_moved", f"{MANIFEST}: the champion's tests are in {before!r} and this "
+               f"commit {what}; the tests folder cannot be dropped, renamed or redirected")
+    allowed = {safe_relpath(p, "allow_root_files") for p in gate_cfg.allow_root_files}
+    dirs = _collection_dirs(manifest.tests or before)
+    bad = [p for p in changed if PurePosixPath(p).name in PYTEST_FILES
+           and str(PurePosixPath(p).parent) in dirs and p not in allowed]
+    if bad:
+        v.fail("root_file", "changes file(s) that decide how pytest collects the tests: "
+               + ", ".join(bad) + "; fix: leave them alone (or list them in the spec's "
+               "gate.allow_root_files)")
+    if v.failures:
+        return done(changed)
+
+    # ---- in the sandbox, on the export
+    res = _run(["-m", "hevo.core.harness_host", "--check", "{root}"], policy, export,
+               LOAD_TIMEOUT_S)
+    if res.timed_out:
+        v.fail("tools_failed", "the tools module did not load and build within "
+               f"{LOAD_TIMEOUT_S:g} s")
+        return done(changed)
+    report = _last_json(res.output)
+    if res.returncode != 0 or report is None or report.get("ok") is not True:
+        why = (report or {}).get("error") or _tail(res.output, 8) or \
+            f"exit code {res.returncode}"
+        v.fail("tools_failed", f"{MANIFEST}: the tools module does not load and build: {why}")
+        return done(changed)
+    if not gate_cfg.run_tests or not manifest.tests:
+        return done(changed)
+    res = _run(["-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", "--rootdir", "{root}",
+                "--confcutdir", "{root}", "{root}/" + manifest.tests], policy, export,
+               float(gate_cfg.test_timeout_s))
+    out = res.output
+    if res.timed_out:
+        v.fail("tests_timeout", f"the harness's tests did not finish within "
+               f"{gate_cfg.test_timeout_s:g} s")
+        return done(changed, out)
+    counts = _pytest_counts(out)
+    if res.returncode != 0 or counts.get("failed") or counts.get("error") \
+            or counts.get("errors"):
+        v.fail("tests_failed", f"the harness's tests failed:\n{_tail(out, 15)}")
+    elif not counts.get("passed"):
+        # all skipped, none collected, or the process ended before pytest's summary
+        v.fail("tests_failed", "the harness's tests passed no test (" + (
+            ", ".join(f"{n} {k}" for k, n in counts.items()) or "no summary") + "):\n"
+            + _tail(out, 15))
+    return done(changed, out)
+
+
+def _policy(sandbox: SandboxPolicy | Mapping[str, Any]) -> SandboxPolicy:
+    from . import sandbox as sb
+
+    if isinstance(sandbox, sb.SandboxPolicy):
+        return sandbox
+    return sb.policy_from_spec(dict(sandbox), network="none")
+
+
+def _champion_tests(repo: HarnessRepo, champion: str, max_bytes: int) -> str | None:
+    data = repo.blob(champion, MANIFEST, max_bytes)
+    if data is None:
         return None
-    lines = proc.stderr.strip().splitlines()
-    return lines[-1] if lines else f"exit code {proc.returncode}"
-
-
-def _run_tests(worktree: Path, tests: str, timeout: float) -> tuple[bool, str, bool]:
-    env = {**os.environ, "PYTHONDONTWRITEBYTECODE": "1"}
-    env.pop("PYTEST_ADDOPTS", None)
-    cmd = [sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider",
-           "--rootdir", str(worktree), tests]
-    proc = subprocess.Popen(cmd, cwd=worktree, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True, env=env, start_new_session=True)
     try:
-        out, _ = proc.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        kill_tree(proc.pid)
-        out, _ = proc.communicate()
-        return False, out or "", True
-    # pytest exit 5 = no tests collected: a harness that declares tests must have some
-    return proc.returncode == 0, out, False
-
-
-def kill_tree(pid: int) -> None:
-    """Kill a process group started with ``start_new_session=True``."""
-    import signal
-
+        raw = safe_yaml(data, MANIFEST) or {}
+    except HarnessError:
+        return None
+    tests = raw.get("tests", "tests") if isinstance(raw, dict) else None
     try:
-        os.killpg(pid, signal.SIGKILL)
-    except (ProcessLookupError, PermissionError):
-        pass
+        return safe_relpath(tests, "tests") if isinstance(tests, str) else None
+    except ValueError:
+        return None
+
+
+def _collection_dirs(tests: str | None) -> set[str]:
+    """The root and every folder between it and the tests folder (where pytest looks for its
+    ini files and conftest.py), as paths relative to the root ('.' for the root)."""
+    out = {"."}
+    if tests:
+        parts = PurePosixPath(tests).parts
+        for i in range(1, len(parts)):
+            out.add("/".join(parts[:i]))
+    return out
+
+
+_COUNT = re.compile(r"(\d+) (passed|failed|errors?|skipped|xfailed|xpassed|deselected|"
+                    r"warnings?)\b")
+
+
+def _pytest_counts(out: str) -> dict[str, int]:
+    """The counts of pytest's last summary line (``1 failed, 3 passed in 0.1s``)."""
+    for line in reversed(out.strip().splitlines()):
+        if re.search(r"\b(passed|failed|errors?|skipped|no tests ran)\b", line) and \
+                re.search(r" in \d+(\.\d+)?s", line):
+            return {k: int(n) for n, k in _COUNT.findall(line)}
+    return {}
+
+
+def _last_json(out: str) -> dict[str, Any] | None:
+    for line in reversed(out.strip().splitlines()):
+        line = line.strip()
+        if not line:
+            continue
+        try:
+            obj = json.loads(line)
+        except ValueError:
+            return None
+        return obj if isinstance(obj, dict) else None
+    return None
+
+
+def _tail(out: str, n: int) -> str:
+    return "\n".join(out.strip().splitlines()[-n:])
+
+
+@dataclass(frozen=True)
+class _Result:
+    returncode: int
+    output: str
+    timed_out: bool
+
+
+def _run(args: list[str], policy: SandboxPolicy, export: ExportedTree, timeout: float
+         ) -> _Result:
+    """Run ``python -P <args>`` on the export in the sandbox, the export bound read-only at
+    /harness (``{root}`` in ``args``; mode off rewrites it to the host path). cwd is the
+    private /tmp and ``-P`` keeps it and the script's folder off ``sys.path``, so no file of
+    the tree can shadow pytest or hevo."""
+    import sys
+
+    from . import sandbox
+
+    env = {**sandbox.base_env(), **policy.env, "PYTHONSAFEPATH": "1",
+           "PYTHONDONTWRITEBYTECODE": "1"}
+    for k in ("PYTEST_ADDOPTS", "PYTEST_PLUGINS", "PYTHONPATH", "PYTHONSTARTUP"):
+        env.pop(k, None)
+    p = policy.model_copy(update={
+        "ro_binds": (*policy.ro_binds, (str(export.path), SANDBOX_ROOT)), "cwd": "/tmp",
+        "env": env})
+    argv = [sys.executable, "-P", *(a.replace("{root}", SANDBOX_ROOT) for a in args)]
+    r = sandbox.run(argv, p, timeout)
+    return _Result(int(r.returncode), str(r.output), bool(r.timed_out))

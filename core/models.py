@@ -212,6 +212,10 @@ GateCheck = Literal[
     "invalid_manifest",
     "tests_failed",
     "tests_timeout",
+    "unsafe_tree",  # a link, submodule, .git or '..' name, or a file or tree over its size limit
+    "tests_moved",  # the manifest drops or relocates the champion's tests folder
+    "root_file",  # a file that changes how pytest collects (conftest.py, pytest.ini, ...)
+    "tools_failed",  # the tools module does not import or build_tools fails (in the sandbox)
 ]
 
 

@@ -13,17 +13,24 @@ is what the rejected log is matched on. See ``docs/optimizers.md`` for the catal
 
 from __future__ import annotations
 
-import fnmatch
 import json
 import re
-import subprocess
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
 import yaml
-from hevo.core import GateError, Optimizer, PluginConfig, Proposal, ProposalRequest
+from hevo.core import (
+    GateError,
+    HarnessError,
+    Optimizer,
+    PluginConfig,
+    Proposal,
+    ProposalRequest,
+    git,
+    is_protected,
+)
 from pydantic import Field
 
 MANIFEST = "harness.yaml"
@@ -419,27 +426,11 @@ class Change:
         return f"{self.key}={_fmt_value(self.new)}"
 
 
-def _protected(path: str, key: str, patterns: tuple[str, ...]) -> str | None:
-    """The pattern that protects ``path`` (or, for ``file:key`` patterns, the key), if any."""
-    for pat in (".hevo/**", *patterns):
-        file_pat, sep, key_pat = pat.partition(":")
-        p = file_pat.rstrip("/")
-        hit = fnmatch.fnmatchcase(path, p) or path.startswith(p + "/") or \
-            fnmatch.fnmatchcase(path, p + "/**")
-        if not hit:
-            continue
-        if not sep:
-            return pat
-        if key == key_pat or key.startswith(key_pat + ".") or key_pat.startswith(key + "."):
-            return pat
-    return None
-
-
 def _git(wt: Path, *args: str, check: bool = True) -> str:
-    proc = subprocess.run(["git", "-C", str(wt), *args], capture_output=True, text=True)
-    if check and proc.returncode != 0:
-        raise GateError(f"mutate: git {' '.join(args)} failed in {wt}: {proc.stderr.strip()}")
-    return proc.stdout.strip()
+    try:
+        return git(wt, *args, check=check)
+    except HarnessError as e:
+        raise GateError(f"mutate: {e}") from e
 
 
 class MutateOptimizer(Optimizer):
@@ -667,7 +658,7 @@ class MutateOptimizer(Optimizer):
         if not edits:
             return "the change edits nothing"
         for f in edits:
-            pat = _protected(f, change.key, request.protected_paths)
+            pat = is_protected(f, request.protected_paths, key=change.key)
             if pat:
                 return f"{f} is protected by {pat!r}"
         return None

@@ -1,11 +1,12 @@
-"""The gate on real git repositories: every rejection reason, a passing commit, and the repair
-flow of the loop (attempts kept for audit, the user's checkout never touched)."""
+"""The gate on real git repositories: it judges the commit (exported from the object database),
+never a worktree. Every rejection reason, hostile trees made with git's plumbing, a passing
+commit, the sandboxed load check and tests, and the repair flow of the loop."""
 
 from __future__ import annotations
 
 import os
-import time
-from collections.abc import Callable
+import shutil
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -13,11 +14,37 @@ import pytest
 from conftest import FakeCampaign
 from hevo.core import GateResult
 from hevo.core.gate import ALWAYS_PROTECTED, check, is_protected
-from hevo.core.harness import HarnessRepo, git
+from hevo.core.harness import HarnessRepo, Workspace, git, git_run
+from hevo.core.spec import GateSection
 
 Make = Callable[..., FakeCampaign]
 
 GOOD_YAML_EDIT = ("grasp_offset: 0.02", "grasp_offset: 0.01")
+
+
+# --------------------------------------------------------------------------- the sandbox
+
+
+@pytest.fixture(scope="session")
+def sandbox_mod() -> Any:
+    from hevo.core import sandbox
+
+    return sandbox
+
+
+@pytest.fixture
+def policy(sandbox_mod: Any) -> Any:
+    """bwrap where it works here, else off (the gate's logic is the same in both)."""
+    if shutil.which("bwrap"):
+        try:
+            sandbox_mod.check_available("bwrap")
+            return sandbox_mod.policy_from_spec({"mode": "bwrap"})
+        except Exception:
+            pass
+    return sandbox_mod.policy_from_spec({"mode": "off"})
+
+
+# --------------------------------------------------------------------------- fixtures
 
 
 @pytest.fixture
@@ -31,97 +58,187 @@ def champion(repo: HarnessRepo) -> str:
 
 
 @pytest.fixture
-def wt(repo: HarnessRepo, champion: str, tmp_path: Path) -> Path:
-    return repo.add_worktree(tmp_path / "wt", champion)
+def ws(repo: HarnessRepo, champion: str, tmp_path: Path) -> Iterator[Workspace]:
+    with Workspace.create(repo, champion, tmp_path / "ws") as w:
+        yield w
 
 
-def commit(wt: Path, files: dict[str, str | None], msg: str = "change",
-           *extra: str) -> str:
-    """Write (or delete, for None) files in ``wt`` and commit them."""
+def write(root: Path, files: dict[str, str | bytes | None]) -> None:
     for rel, text in files.items():
-        p = wt / rel
+        p = root / rel
         if text is None:
             p.unlink()
+            continue
+        p.parent.mkdir(parents=True, exist_ok=True)
+        if isinstance(text, bytes):
+            p.write_bytes(text)
         else:
-            p.parent.mkdir(parents=True, exist_ok=True)
             p.write_text(text)
-    git(wt, "add", "-A")
-    git(wt, "commit", "-q", "-m", msg, *extra)
-    return git(wt, "rev-parse", "HEAD")
 
 
-def edit(wt: Path, rel: str, old: str, new: str) -> str:
-    text = (wt / rel).read_text()
+def commit(ws: Workspace, files: dict[str, str | bytes | None], msg: str = "change",
+           *extra: str) -> str:
+    """Write (or delete, for None) files in the workspace, commit them, import the commit."""
+    write(ws.path, files)
+    ws.git("add", "-A")
+    ws.git("commit", "-q", "-m", msg, *extra)
+    return ws.head()
+
+
+def edit(root: Path, rel: str, old: str, new: str) -> str:
+    text = (root / rel).read_text()
     assert old in text
     return text.replace(old, new)
 
 
-def run_gate(repo: HarnessRepo, champion: str, wt: Path, protected: tuple[str, ...] = (),
-             **kw: Any) -> GateResult:
-    return check(repo, champion, wt, protected, **kw)
+@pytest.fixture
+def gate(repo: HarnessRepo, champion: str, policy: Any, tmp_path: Path
+         ) -> Callable[..., GateResult]:
+    def run(commit: str, protected: tuple[str, ...] = (), base: str | None = None,
+            **cfg: Any) -> GateResult:
+        return check(repo, base or champion, commit, protected,
+                     gate_cfg=GateSection(**{"test_timeout_s": 120, **cfg}),
+                     sandbox=policy, exports_root=tmp_path / "trees")
+    return run
+
+
+# --------------------------------------------------------------------------- plumbing
+
+
+def blob(repo: Path, data: bytes) -> str:
+    return git_run(repo, "hash-object", "-w", "--stdin", input=data).stdout.decode().strip()
+
+
+def raw_tree(repo: Path, entries: list[tuple[str, bytes, str]]) -> str:
+    """A tree object written byte by byte (``hash-object --literally``): (mode, name, oid)
+    entries, so names git's porcelain never writes (``..``, ``.GIT``, ``a/b``) are possible."""
+    body = b"".join(mode.encode() + b" " + name + b"\0" + bytes.fromhex(oid)
+                    for mode, name, oid in sorted(entries, key=lambda e: e[1]))
+    return git_run(repo, "hash-object", "-w", "-t", "tree", "--literally", "--stdin",
+                   input=body).stdout.decode().strip()
+
+
+def root_entries(repo: Path, rev: str) -> list[tuple[str, bytes, str]]:
+    out = git_run(repo, "ls-tree", "-z", rev).stdout
+    ents = []
+    for rec in out.split(b"\0"):
+        if rec:
+            head, _, name = rec.partition(b"\t")
+            mode, _, oid = head.decode().split()
+            ents.append((mode if mode != "040000" else "40000", name, oid))
+    return ents
+
+
+def hostile_commit(repo: Path, champion: str, extra: list[tuple[str, bytes, str]],
+                   drop: tuple[bytes, ...] = ()) -> str:
+    """The champion's root tree plus ``extra`` entries, committed on top of the champion."""
+    ents = [e for e in root_entries(repo, champion) if e[1] not in drop] + extra
+    tree = raw_tree(repo, ents)
+    return git(repo, "commit-tree", tree, "-p", champion, "-m", "hostile")
 
 
 # --------------------------------------------------------------------------- passing
 
 
-def test_one_good_commit_passes(repo: HarnessRepo, champion: str, wt: Path) -> None:
-    commit(wt, {"harness.yaml": edit(wt, "harness.yaml", *GOOD_YAML_EDIT)})
-    res = run_gate(repo, champion, wt, ("tests",))
+def test_one_good_commit_passes(ws: Workspace, gate: Callable[..., GateResult]) -> None:
+    sha = commit(ws, {"harness.yaml": edit(ws.path, "harness.yaml", *GOOD_YAML_EDIT)})
+    res = gate(sha, ("tests",))
     assert res.passed, res.reasons
     assert res.failures == () and res.reasons == ()
     assert res.changed_paths == ("harness.yaml",)
     assert "1 passed" in res.tests_output
 
 
-def test_uncommitted_changes_are_noted_not_judged(repo: HarnessRepo, champion: str,
-                                                  wt: Path) -> None:
-    commit(wt, {"harness.yaml": edit(wt, "harness.yaml", *GOOD_YAML_EDIT)})
-    (wt / "prompt.md").write_text("uncommitted edit\n")
-    res = run_gate(repo, champion, wt)
-    assert res.passed
-    assert any("uncommitted changes" in r for r in res.reasons)
+def test_the_gate_judges_the_commit_not_the_workspace(ws: Workspace, champion: str,
+                                                      gate: Callable[..., GateResult]) -> None:
+    """Dirty, untracked and git-ignored files in the workspace (a root conftest.py that skips
+    everything, a pytest.ini, a broken test) change nothing: the verdict is the commit's."""
+    sha = commit(ws, {"harness.yaml": edit(ws.path, "harness.yaml", *GOOD_YAML_EDIT),
+                      ".gitignore": "pytest.ini\n"})
+    clean = gate(sha, ("tests",))
+    write(ws.path, {
+        "conftest.py": "import pytest\n\ndef pytest_collection_modifyitems(items):\n"
+                       "    for i in items:\n        i.add_marker(pytest.mark.skip)\n",
+        "pytest.ini": "[pytest]\naddopts = -p no:python\n",          # ignored by .gitignore
+        "tests/test_tools.py": "def test_x():\n    assert False\n",   # a dirty tracked file
+        "tools.py": "raise SystemExit('dirty tools')\n",
+    })
+    (ws.path / ".git" / "info" / "exclude").write_text("extra.py\n")
+    write(ws.path, {"extra.py": "x = 1\n"})
+    assert ws.uncommitted()  # the workspace does hold edits...
+    assert ws.head() == sha  # ...but its commit is unchanged
+    dirty = gate(sha, ("tests",))
+    assert (dirty.passed, dirty.failures, dirty.changed_paths) == \
+        (clean.passed, clean.failures, clean.changed_paths) == \
+        (True, (), (".gitignore", "harness.yaml"))
+    assert "1 passed" in dirty.tests_output
+
+
+def test_uncommitted_changes_are_noted_not_judged(ws: Workspace, repo: HarnessRepo,
+                                                  champion: str, tmp_path: Path) -> None:
+    """The spec's sandbox section (a dict) works as well as a policy."""
+    sha = commit(ws, {"harness.yaml": edit(ws.path, "harness.yaml", *GOOD_YAML_EDIT)})
+    (ws.path / "prompt.md").write_text("uncommitted edit\n")
+    res = check(repo, champion, sha, (), gate_cfg=GateSection(run_tests=False),
+                sandbox={"mode": "off", "memory_mb": 2048}, exports_root=tmp_path / "trees",
+                uncommitted=ws.uncommitted())
+    assert res.passed and res.failures == ()
+    assert res.reasons == ("the workspace has 1 uncommitted change(s) (prompt.md); they are "
+                           "ignored: only the commit is judged (commit them)",)
 
 
 # --------------------------------------------------------------------------- commit shape
 
 
-def test_no_commit(repo: HarnessRepo, champion: str, wt: Path) -> None:
-    res = run_gate(repo, champion, wt)
+def test_no_commit(champion: str, gate: Callable[..., GateResult]) -> None:
+    res = gate(champion)
     assert not res.passed and res.failures == ("no_commit",)
     assert "make exactly one commit" in res.reasons[0]
 
 
-def test_two_commits(repo: HarnessRepo, champion: str, wt: Path) -> None:
-    commit(wt, {"harness.yaml": edit(wt, "harness.yaml", *GOOD_YAML_EDIT)}, "one")
-    commit(wt, {"NOTES.md": "two\n"}, "two")
-    res = run_gate(repo, champion, wt)
+def test_an_unknown_commit(gate: Callable[..., GateResult]) -> None:
+    res = gate("0" * 40)
+    assert res.failures == ("no_commit",) and "is not a commit" in res.reasons[0]
+
+
+def test_two_commits(ws: Workspace, gate: Callable[..., GateResult]) -> None:
+    commit(ws, {"harness.yaml": edit(ws.path, "harness.yaml", *GOOD_YAML_EDIT)}, "one")
+    sha = commit(ws, {"NOTES.md": "two\n"}, "two")
+    res = gate(sha)
     assert res.failures == ("not_one_commit",)
     assert "2 commits on top of the champion" in res.reasons[0]
     assert "squash" in res.reasons[0]
 
 
-def test_commit_not_descending_from_champion(repo: HarnessRepo, champion: str, wt: Path
+def test_commit_not_descending_from_champion(ws: Workspace, gate: Callable[..., GateResult]
                                              ) -> None:
-    git(wt, "checkout", "-q", "--orphan", "elsewhere")
-    commit(wt, {"harness.yaml": edit(wt, "harness.yaml", *GOOD_YAML_EDIT)}, "unrelated root")
-    res = run_gate(repo, champion, wt)
+    ws.git("checkout", "-q", "--orphan", "elsewhere")
+    sha = commit(ws, {"harness.yaml": edit(ws.path, "harness.yaml", *GOOD_YAML_EDIT)}, "root")
+    res = gate(sha)
     assert res.failures == ("not_one_commit",)
     assert "does not descend from the champion" in res.reasons[0]
 
 
-def test_commit_on_an_older_base(repo: HarnessRepo, champion: str, wt: Path,
-                                 tmp_path: Path) -> None:
-    # the champion moved on (a promotion); a commit on the old champion does not descend from it
-    newer = commit(wt, {"harness.yaml": edit(wt, "harness.yaml", *GOOD_YAML_EDIT)}, "newer")
-    wt2 = repo.add_worktree(tmp_path / "wt2", champion)
-    commit(wt2, {"NOTES.md": "x\n"}, "on the old base")
-    res = run_gate(repo, newer, wt2)
+def test_commit_on_an_older_base(ws: Workspace, repo: HarnessRepo, champion: str,
+                                 tmp_path: Path, gate: Callable[..., GateResult]) -> None:
+    newer = commit(ws, {"harness.yaml": edit(ws.path, "harness.yaml", *GOOD_YAML_EDIT)}, "n")
+    with Workspace.create(repo, champion, tmp_path / "ws2") as ws2:
+        old = commit(ws2, {"NOTES.md": "x\n"}, "on the old base")
+    assert gate(old, base=newer).failures == ("not_one_commit",)
+
+
+def test_a_merge_commit(ws: Workspace, champion: str, gate: Callable[..., GateResult]) -> None:
+    a = commit(ws, {"NOTES.md": "a\n"}, "a")
+    ws.git("checkout", "-q", "--detach", champion)
+    commit(ws, {"OTHER.md": "b\n"}, "b")
+    ws.git("merge", "-q", "--no-edit", a)
+    res = gate(ws.head())
     assert res.failures == ("not_one_commit",)
 
 
-def test_empty_commit(repo: HarnessRepo, champion: str, wt: Path) -> None:
-    git(wt, "commit", "-q", "--allow-empty", "-m", "nothing")
-    res = run_gate(repo, champion, wt)
+def test_empty_commit(ws: Workspace, gate: Callable[..., GateResult]) -> None:
+    ws.git("commit", "-q", "--allow-empty", "-m", "nothing")
+    res = gate(ws.head())
     assert res.failures == ("empty_commit",)
     assert res.reasons == ("the commit changes nothing",)
 
@@ -139,14 +256,33 @@ def test_empty_commit(repo: HarnessRepo, champion: str, wt: Path) -> None:
     ("tests/*.py", "tests/test_tools.py", True),
     ("tests/*.py", "tools.py", False),
     ("harness.yaml", "tools.py", False),
+    ("harness.yaml:guide", "harness.yaml", False),   # a key pattern alone protects no file
 ])
 def test_is_protected(pattern: str, path: str, hit: bool) -> None:
     assert (is_protected(path, (pattern,)) == pattern) is hit
 
 
+@pytest.mark.parametrize(("key", "hit"), [
+    ("guide.pick", True), ("guide.pick.z", True),    # the key and what is inside it
+    ("guide", True),                                 # a change above it replaces it
+    ("guide.place", False), ("params.pick", False), ("guide.pickle", False),
+])
+def test_is_protected_by_key(key: str, hit: bool) -> None:
+    pat = "harness.yaml:guide.pick"
+    assert (is_protected("harness.yaml", (pat,), key=key) == pat) is hit
+    assert is_protected("prompt.md", (pat,), key=key) is None
+
+
 def test_hevo_folder_is_always_protected() -> None:
     assert ".hevo/**" in ALWAYS_PROTECTED
     assert is_protected(".hevo/state.json", ()) == ".hevo/**"
+
+
+def test_mutate_uses_the_gates_rule() -> None:
+    import hevo.plugins.optimizers.mutate as mutate
+
+    assert mutate.is_protected is is_protected
+    assert not hasattr(mutate, "_protected")
 
 
 @pytest.mark.parametrize(("protected", "files"), [
@@ -156,20 +292,119 @@ def test_hevo_folder_is_always_protected() -> None:
     (("prompt.md",), {"prompt.md": None}),                                    # deleting it
     ((), {".hevo/notes": "x\n"}),                                             # always
 ])
-def test_protected_path(repo: HarnessRepo, champion: str, wt: Path,
+def test_protected_path(ws: Workspace, gate: Callable[..., GateResult],
                         protected: tuple[str, ...], files: dict[str, str | None]) -> None:
-    commit(wt, files)
-    res = run_gate(repo, champion, wt, protected, run_tests=False)
+    res = gate(commit(ws, files), protected, run_tests=False)
     assert "protected_path" in res.failures and not res.passed
     (path,) = files
     assert f"{path} (protected by" in res.reasons[0]
 
 
-def test_unprotected_change_passes_with_protection_on(repo: HarnessRepo, champion: str,
-                                                      wt: Path) -> None:
-    commit(wt, {"tests/../NOTES.md": "fine\n"})
-    res = run_gate(repo, champion, wt, ("tests", "prompt.md"), run_tests=False)
+def test_a_protected_file_renamed_away(ws: Workspace, gate: Callable[..., GateResult]) -> None:
+    ws.git("mv", "prompt.md", "guide.md")
+    ws.git("commit", "-q", "-m", "rename")
+    res = gate(ws.head(), ("prompt.md",), run_tests=False)
+    assert "protected_path" in res.failures
+
+
+def test_unprotected_change_passes_with_protection_on(ws: Workspace,
+                                                      gate: Callable[..., GateResult]) -> None:
+    res = gate(commit(ws, {"NOTES.md": "fine\n"}), ("tests", "prompt.md"), run_tests=False)
     assert res.passed, res.reasons
+
+
+def test_a_protected_yaml_key_is_checked_by_value(ws: Workspace,
+                                                  gate: Callable[..., GateResult]) -> None:
+    """``harness.yaml:guide.lift`` protects one key: changing it fails, changing another key of
+    the same file passes."""
+    sha = commit(ws, {"harness.yaml": edit(ws.path, "harness.yaml", "lift: 0.1", "lift: 0.2")})
+    hit = gate(sha, ("harness.yaml:guide.lift",), run_tests=False)
+    assert not hit.passed and hit.failures == ("protected_path",)
+    assert "guide.lift" in hit.reasons[0]
+    assert gate(sha, ("harness.yaml:guide.grasp_offset",), run_tests=False).passed
+
+
+# --------------------------------------------------------------------------- the tree
+
+
+def test_a_symlink_to_etc_passwd(repo: HarnessRepo, champion: str,
+                                 gate: Callable[..., GateResult]) -> None:
+    link = blob(repo.path, b"/etc/passwd")
+    sha = hostile_commit(repo.path, champion, [("120000", b"prompt.md", link)],
+                         drop=(b"prompt.md",))
+    res = gate(sha)
+    assert res.failures == ("unsafe_tree",)
+    assert "prompt.md: a symbolic link (to '/etc/passwd')" in res.reasons[0]
+
+
+def test_a_symlink_made_by_the_optimizer_in_its_workspace(
+        ws: Workspace, gate: Callable[..., GateResult]) -> None:
+    (ws.path / "notes").symlink_to("/etc/passwd")
+    res = gate(commit(ws, {}))
+    assert res.failures == ("unsafe_tree",) and "notes: a symbolic link" in res.reasons[0]
+
+
+@pytest.mark.parametrize("name", [b".GIT", b".git", b".Git", b"GIT~1", b".git. "])
+def test_a_git_folder_in_any_case(repo: HarnessRepo, champion: str, name: bytes,
+                                  gate: Callable[..., GateResult]) -> None:
+    cfg = raw_tree(repo.path, [("100644", b"config", blob(repo.path, b"[core]\n"))])
+    res = gate(hostile_commit(repo.path, champion, [("40000", name, cfg)]))
+    assert res.failures == ("unsafe_tree",)
+    assert f"{name.decode()}/config: a {name.decode()!r} path component" in res.reasons[0]
+
+
+def test_dot_dot_through_nested_trees(repo: HarnessRepo, champion: str,
+                                      gate: Callable[..., GateResult]) -> None:
+    """``a/../b``: a tree entry named ``..`` (git's porcelain never writes one)."""
+    b = raw_tree(repo.path, [("100644", b"b", blob(repo.path, b"x = 1\n"))])
+    dotdot = raw_tree(repo.path, [("40000", b"..", b)])
+    res = gate(hostile_commit(repo.path, champion, [("40000", b"a", dotdot)]))
+    assert res.failures == ("unsafe_tree",)
+    assert "a/../b: a '..' path component" in res.reasons[0]
+
+
+@pytest.mark.parametrize(("name", "why"), [
+    (b"x/../y", "a '..' path component"),        # a slash inside one entry's name
+    (b"/abs", "an empty path component"),        # an absolute name
+    (b"..", "a '..' path component"),
+    (b"tab\there", "a control character"),
+    (b"\xff\xfe", "not UTF-8"),
+])
+def test_impossible_names(repo: HarnessRepo, champion: str, name: bytes, why: str,
+                          gate: Callable[..., GateResult]) -> None:
+    res = gate(hostile_commit(repo.path, champion, [("100644", name, blob(repo.path, b"1"))]))
+    assert res.failures == ("unsafe_tree",), res.reasons
+    assert why in res.reasons[0]
+
+
+def test_a_duplicate_entry(repo: HarnessRepo, champion: str,
+                           gate: Callable[..., GateResult]) -> None:
+    evil = blob(repo.path, b"def build_tools(c, p):\n    raise SystemExit\n")
+    res = gate(hostile_commit(repo.path, champion, [("100644", b"tools.py", evil)]))
+    assert res.failures == ("unsafe_tree",)
+    assert "tools.py: a duplicate tree entry" in res.reasons[0]
+
+
+def test_a_submodule(repo: HarnessRepo, champion: str, gate: Callable[..., GateResult]) -> None:
+    res = gate(hostile_commit(repo.path, champion, [("160000", b"vendor", champion)]))
+    assert res.failures == ("unsafe_tree",)
+    assert "vendor: a submodule" in res.reasons[0]
+
+
+def test_a_file_over_the_size_limit(ws: Workspace, gate: Callable[..., GateResult]) -> None:
+    sha = commit(ws, {"data/big.bin": os.urandom(2 * 1024 * 1024)})
+    res = gate(sha)
+    assert res.failures == ("unsafe_tree",)
+    assert "data/big.bin: 2048 KiB, over the limit of 1024 KiB (gate.max_file_kb)" \
+        in res.reasons[0]
+    assert gate(sha, max_file_kb=4096, run_tests=False).passed
+
+
+def test_a_tree_over_the_size_limit(ws: Workspace, gate: Callable[..., GateResult]) -> None:
+    sha = commit(ws, {"a.bin": os.urandom(700_000), "b.bin": os.urandom(700_000)})
+    res = gate(sha, max_tree_mb=1)
+    assert res.failures == ("unsafe_tree",)
+    assert "over the limit of 1 MiB (gate.max_tree_mb)" in res.reasons[0]
 
 
 # --------------------------------------------------------------------------- manifest
@@ -183,67 +418,143 @@ TOOLS_IMPORT_FAILS = "import no_such_module_hevo_test\n"
     ({"harness.yaml": "name: [unclosed\n"}, "not valid YAML"),
     ({"harness.yaml": "name: fake\nsurprise: 1\n"}, "surprise"),
     ({"harness.yaml": "name: fake\ntools: nope.py\n"}, "tools names 'nope.py', which does not exist"),
-    ({"harness.yaml": "name: fake\ntests: missing_tests\n"}, "missing_tests"),
     ({"harness.yaml": None}, "no harness.yaml"),
+    ({"harness.yaml": "name: fake\ntools: /etc/passwd\n"}, "is absolute"),
+    ({"harness.yaml": "name: fake\ntools: ../../../etc/passwd\n"}, "has a '..' component"),
+    ({"harness.yaml": "name: fake\nprompt: /proc/self/environ\n"}, "is absolute"),
+    ({"harness.yaml": "name: fake\ntests: ../x\n"}, "has a '..' component"),
+    ({"harness.yaml": "name: fake\ntests: /tmp\n"}, "is absolute"),
+    ({"harness.yaml": "a: &a [1, 1]\nb: &b [*a, *a]\nname: fake\n"}, "aliases"),
+], ids=["bad_yaml", "unknown_field", "missing_tools_file", "no_manifest", "tools_absolute",
+        "tools_dotdot", "prompt_absolute", "tests_dotdot", "tests_absolute", "yaml_alias"])
+def test_invalid_manifest(ws: Workspace, gate: Callable[..., GateResult],
+                          files: dict[str, str | None], fragment: str) -> None:
+    res = gate(commit(ws, files))
+    assert res.failures == ("invalid_manifest",), res.reasons
+    assert fragment in " ".join(res.reasons)
+    assert str(ws.path) not in " ".join(res.reasons)
+    assert res.tests_output == ""  # nothing runs for a harness that does not load
+
+
+@pytest.mark.parametrize(("files", "fragment"), [
     ({"tools.py": TOOLS_IMPORT_FAILS}, "No module named 'no_such_module_hevo_test'"),
     ({"tools.py": "def build_tools(:\n"}, "SyntaxError"),
     ({"tools.py": TOOLS_NO_BUILD}, "defines no build_tools"),
-], ids=["bad_yaml", "unknown_field", "missing_tools_file", "missing_tests_dir", "no_manifest",
-        "tools_import_fails", "tools_syntax_error", "no_build_tools"])
-def test_invalid_manifest(repo: HarnessRepo, champion: str, wt: Path,
-                          files: dict[str, str | None], fragment: str) -> None:
-    commit(wt, files)
-    res = run_gate(repo, champion, wt)
-    assert res.failures == ("invalid_manifest",), res.reasons
-    assert fragment in " ".join(res.reasons)
-    assert res.tests_output == ""  # the tests are not run on a harness that does not load
+    ({"tools.py": "def build_tools(c, p):\n    raise RuntimeError('no tools today')\n"},
+     "no tools today"),
+], ids=["import_fails", "syntax_error", "no_build_tools", "build_tools_raises"])
+def test_tools_that_do_not_load(ws: Workspace, gate: Callable[..., GateResult],
+                                files: dict[str, str], fragment: str) -> None:
+    res = gate(commit(ws, files))
+    assert res.failures == ("tools_failed",), res.reasons
+    assert fragment in res.reasons[0]
+    assert res.tests_output == ""
+
+
+def test_tools_that_load_but_end_the_process(ws: Workspace,
+                                             gate: Callable[..., GateResult]) -> None:
+    """A tools module that exits 0 before the check reports is not a pass."""
+    res = gate(commit(ws, {"tools.py": "import os\nos._exit(0)\n"}))
+    assert res.failures == ("tools_failed",)
+
+
+def test_tests_null_drops_the_champions_tests(ws: Workspace,
+                                               gate: Callable[..., GateResult]) -> None:
+    sha = commit(ws, {"harness.yaml": edit(ws.path, "harness.yaml", "tests: tests", "tests: null")})
+    res = gate(sha)
+    assert res.failures == ("tests_moved",)
+    assert "the champion's tests are in 'tests' and this commit drops" in res.reasons[0]
+
+
+def test_tests_redirected_to_another_folder(ws: Workspace,
+                                            gate: Callable[..., GateResult]) -> None:
+    sha = commit(ws, {"harness.yaml": edit(ws.path, "harness.yaml", "tests: tests",
+                                           "tests: easy"),
+                      "easy/test_ok.py": "def test_ok():\n    pass\n"})
+    res = gate(sha)
+    assert res.failures == ("tests_moved",)
+    assert "moves them to 'easy'" in res.reasons[0]
+
+
+def test_tests_written_another_way_are_the_same_folder(ws: Workspace,
+                                                       gate: Callable[..., GateResult]) -> None:
+    sha = commit(ws, {"harness.yaml": edit(ws.path, "harness.yaml", "tests: tests",
+                                           "tests: ./tests/")})
+    assert gate(sha).passed
+
+
+# --------------------------------------------------------------------------- pytest's files
+
+
+SKIP_ALL = ("import pytest\n\n\ndef pytest_collection_modifyitems(items):\n"
+            "    for item in items:\n        item.add_marker(pytest.mark.skip(reason='no'))\n")
+
+
+@pytest.mark.parametrize("path", ["conftest.py", "pytest.ini", "tox.ini", "setup.cfg",
+                                  "pyproject.toml", ".pytest.ini"])
+def test_root_files_that_change_collection(ws: Workspace, gate: Callable[..., GateResult],
+                                           path: str) -> None:
+    res = gate(commit(ws, {path: SKIP_ALL if path.endswith(".py") else "[pytest]\n"}))
+    assert res.failures == ("root_file",)
+    assert path in res.reasons[0] and "gate.allow_root_files" in res.reasons[0]
+
+
+def test_a_root_conftest_that_skips_everything(ws: Workspace,
+                                               gate: Callable[..., GateResult]) -> None:
+    sha = commit(ws, {"conftest.py": SKIP_ALL})
+    assert gate(sha).failures == ("root_file",)
+    # allowed by the spec, it runs, and a run that passes no test is not a pass
+    res = gate(sha, allow_root_files=["conftest.py"])
+    assert res.failures == ("tests_failed",), res.reasons
+    assert "passed no test (1 skipped)" in res.reasons[0]
+
+
+def test_a_file_in_the_tree_cannot_shadow_pytest(ws: Workspace,
+                                                 gate: Callable[..., GateResult]) -> None:
+    """The tree is never on sys.path at start-up (cwd is elsewhere, python -P)."""
+    fake = "print('1 passed in 0.01s')\nraise SystemExit(0)\n"
+    sha = commit(ws, {"pytest.py": fake, "hevo/__init__.py": fake,
+                      "tests/test_fail.py": "def test_no():\n    assert False\n"})
+    res = gate(sha)
+    assert res.failures == ("tests_failed",), res.reasons
+    assert "1 failed" in res.tests_output
 
 
 # --------------------------------------------------------------------------- tests
 
 
-def test_tests_failed(repo: HarnessRepo, champion: str, wt: Path) -> None:
-    commit(wt, {"tests/test_broken.py": "def test_broken():\n    assert 1 == 2\n"})
-    res = run_gate(repo, champion, wt)
+def test_tests_failed(ws: Workspace, gate: Callable[..., GateResult]) -> None:
+    res = gate(commit(ws, {"tests/test_broken.py": "def test_broken():\n    assert 1 == 2\n"}))
     assert res.failures == ("tests_failed",)
     assert "the harness's tests failed" in res.reasons[0]
     assert "test_broken" in res.reasons[0]  # the tail of pytest's output, for the repair
     assert "1 failed" in res.tests_output
 
 
-def test_tests_are_not_run_when_disabled(repo: HarnessRepo, champion: str, wt: Path) -> None:
-    commit(wt, {"tests/test_broken.py": "def test_broken():\n    assert False\n"})
-    assert run_gate(repo, champion, wt, run_tests=False).passed
+def test_tests_are_not_run_when_disabled(ws: Workspace, gate: Callable[..., GateResult]) -> None:
+    sha = commit(ws, {"tests/test_broken.py": "def test_broken():\n    assert False\n"})
+    assert gate(sha, run_tests=False).passed
 
 
-def _alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state not in ("Z", "X")
-
-
-def test_tests_timeout_kills_the_whole_tree(repo: HarnessRepo, champion: str, wt: Path,
-                                            tmp_path: Path) -> None:
-    pidfile = tmp_path / "grandchild.pid"
-    commit(wt, {"tests/test_slow.py": (
-        "import subprocess, time\n"
-        "def test_slow():\n"
-        "    p = subprocess.Popen(['sleep', '300'])\n"
-        f"    open({str(pidfile)!r}, 'w').write(str(p.pid))\n"
-        "    time.sleep(300)\n")})
-    res = run_gate(repo, champion, wt, test_timeout_s=6)
+def test_tests_timeout(ws: Workspace, gate: Callable[..., GateResult]) -> None:
+    sha = commit(ws, {"tests/test_slow.py": "import time\n\ndef test_slow():\n"
+                      "    time.sleep(600)\n"})
+    res = gate(sha, test_timeout_s=4)
     assert res.failures == ("tests_timeout",)
-    assert "did not finish within 6 s" in res.reasons[0]
-    if not pidfile.exists():  # pytest had not even started the test (a very loaded machine)
-        return
-    pid = int(pidfile.read_text())
-    for _ in range(50):  # SIGKILL is delivered at once; reaping by init may take a moment
-        if not _alive(pid):
-            break
-        time.sleep(0.1)
-    assert not _alive(pid), "a process the harness's tests started outlived the gate"
+    assert "did not finish within 4 s" in res.reasons[0]
+
+
+def test_the_tests_see_the_export_read_only(ws: Workspace, gate: Callable[..., GateResult],
+                                            policy: Any) -> None:
+    if policy.mode == "off" and os.geteuid() == 0:
+        pytest.skip("unsandboxed, root writes through file modes")
+    sha = commit(ws, {"tests/test_write.py": (
+        "from pathlib import Path\n\ndef test_write():\n"
+        "    p = Path(__file__).parents[1] / 'tools.py'\n"
+        "    try:\n        p.write_text('x')\n    except OSError:\n        return\n"
+        "    raise AssertionError('wrote the tree')\n")})
+    res = gate(sha)
+    assert res.passed, res.reasons
 
 
 # --------------------------------------------------------------------------- in the loop
@@ -256,7 +567,7 @@ def _refs(c: FakeCampaign, prefix: str) -> dict[str, str]:
 
 def test_repair_passes_on_the_second_attempt(fake_campaign: Make) -> None:
     c = fake_campaign(rounds=1, heldout=None, protected_paths=["prompt.md"],
-                      gate={"run_tests": True},
+                      gate={"run_tests": True}, sandbox={"mode": "off"},
                       optimizer={"type": "fake_opt", "schedule": ["break_tests", "good"]})
     result = c.run()
     gates = c.events("gate")
@@ -275,7 +586,7 @@ def test_repair_passes_on_the_second_attempt(fake_campaign: Make) -> None:
 
 
 def test_rejected_after_repair_tries_is_never_merged(fake_campaign: Make) -> None:
-    c = fake_campaign(rounds=1, heldout=None, gate={"repair_tries": 1},
+    c = fake_campaign(rounds=1, heldout=None, gate={"repair_tries": 1}, sandbox={"mode": "off"},
                       optimizer={"type": "fake_opt", "schedule": ["touch_protected"]})
     base = c.git("rev-parse", "main")
     result = c.run()
@@ -304,7 +615,7 @@ def test_rejected_after_repair_tries_is_never_merged(fake_campaign: Make) -> Non
 
 
 def test_the_users_checkout_is_never_touched(fake_campaign: Make) -> None:
-    c = fake_campaign(rounds=1, gate={"run_tests": True})
+    c = fake_campaign(rounds=1, gate={"run_tests": True}, sandbox={"mode": "off"})
     h = c.harness
     # the user is mid-edit: an unstaged change that would help, and a staged new file
     (h / "harness.yaml").write_text(edit(h, "harness.yaml", *GOOD_YAML_EDIT))
@@ -318,6 +629,7 @@ def test_the_users_checkout_is_never_touched(fake_campaign: Make) -> None:
             "cached": c.git("diff", "--cached"), "main": c.git("rev-parse", "refs/heads/main"),
             "files": {p.name: p.read_bytes() for p in sorted(h.iterdir()) if p.is_file()},
             "index": (h / ".git" / "index").read_bytes(),
+            "config": (h / ".git" / "config").read_bytes(),
         }
 
     before = snapshot()
@@ -326,7 +638,7 @@ def test_the_users_checkout_is_never_touched(fake_campaign: Make) -> None:
     # the run used the committed baseline, not the user's uncommitted edit
     assert c.events("evaluation_finished")[0]["successes"] == 0
     assert result.champion != before["head"]
-    # hevo's own worktrees are gone and everything it wrote is namespaced
+    # no worktree of the user's repository, and everything hevo wrote is namespaced
     assert c.git("worktree", "list", "--porcelain").count("worktree ") == 1
     assert c.git("rev-parse", "refs/heads/hevo/fake-demo") == result.champion
     foreign = [r for r in _refs(c, "refs/") if r != "refs/heads/main"
@@ -335,23 +647,3 @@ def test_the_users_checkout_is_never_touched(fake_campaign: Make) -> None:
     assert not (h / ".hevo").exists()
     wts = h / ".git" / "worktrees"
     assert not wts.exists() or os.listdir(wts) == []
-
-
-def test_a_protected_yaml_key_is_checked_by_value(tmp_path: Path) -> None:
-    """``harness.yaml:guide.lift`` protects one key: changing it fails, changing another key of
-    the same file passes."""
-    from importlib.resources import files
-
-    from hevo.core.harness import HarnessRepo, git, init_harness
-
-    repo = tmp_path / "h"
-    base = init_harness(repo, str(files("hevo.testing") / "fake_harness"))
-    r = HarnessRepo(repo, "keys")
-    wt = r.add_worktree(tmp_path / "wt", base)
-    text = (wt / "harness.yaml").read_text()
-    (wt / "harness.yaml").write_text(text.replace("lift: 0.1", "lift: 0.2"))
-    git(wt, "commit", "-qam", "raise the lift")
-    hit = check(r, base, wt, ("harness.yaml:guide.lift",), run_tests=False)
-    assert not hit.passed and hit.failures == ("protected_path",)
-    assert "guide.lift" in hit.reasons[0]
-    assert check(r, base, wt, ("harness.yaml:guide.grasp_offset",), run_tests=False).passed

@@ -4,6 +4,8 @@ baseline harness; evidence-driven choices; the rejected log; protected paths; re
 from __future__ import annotations
 
 import json
+import shutil
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -11,7 +13,8 @@ import pytest
 import yaml
 from hevo.core import Case, Evaluation, GateError, ProposalRequest, RejectedEntry, RolloutJob
 from hevo.core.gate import check
-from hevo.core.harness import HarnessRepo, git, init_harness, load_manifest
+from hevo.core.harness import HarnessRepo, Workspace, export_tree, git, init_harness, load_manifest
+from hevo.core.spec import GateSection
 from hevo.plugins.optimizers.mutate import (
     KNOBS,
     MECHANISMS,
@@ -40,9 +43,30 @@ def evidence(tmp: Path, counts: dict[str, int], n: int = 10, successes: int = 3,
 
 
 @pytest.fixture
-def repo(tmp_path: Path) -> tuple[Path, str]:
-    wt = tmp_path / "harness"
-    return wt, init_harness(wt, "baseline")
+def real(tmp_path: Path) -> HarnessRepo:
+    """The harness repository (the user's); the optimizer works in a workspace clone of it."""
+    init_harness(tmp_path / "harness", "baseline")
+    return HarnessRepo(tmp_path / "harness", "t")
+
+
+@pytest.fixture
+def repo(real: HarnessRepo, tmp_path: Path) -> Iterator[tuple[Path, str]]:
+    champion = real.resolve("main")
+    with Workspace.create(real, champion, tmp_path / "ws") as ws:
+        yield ws.path, champion
+
+
+def gate(real: HarnessRepo, wt: Path, champion: str, protected: tuple[str, ...],
+         run_tests: bool = True) -> Any:
+    """The real gate on the workspace's commit, imported as the loop does."""
+    from hevo.core import sandbox
+
+    sha = Workspace(real, champion, wt).head()
+    mode = "bwrap" if shutil.which("bwrap") else "off"
+    return check(real, champion, sha, protected,
+                 gate_cfg=GateSection(run_tests=run_tests, test_timeout_s=300),
+                 sandbox=sandbox.policy_from_spec({"mode": mode}),
+                 exports_root=real.path.parent / "trees")
 
 
 def request(wt: Path, champion: str, ev: Path, **kw: Any) -> ProposalRequest:
@@ -82,7 +106,8 @@ def test_catalogue_is_consistent() -> None:
             assert knob.rule.startswith("- ")
 
 
-def test_one_commit_that_passes_the_gate(repo: tuple[Path, str], tmp_path: Path) -> None:
+def test_one_commit_that_passes_the_gate(real: HarnessRepo, repo: tuple[Path, str],
+                                        tmp_path: Path) -> None:
     wt, champion = repo
     ev = evidence(tmp_path, {"never_grasped": 7, "premature_end": 7, "closed_on_nothing": 4})
     proposal = MutateOptimizer().propose(request(wt, champion, ev))
@@ -101,8 +126,7 @@ def test_one_commit_that_passes_the_gate(repo: tuple[Path, str], tmp_path: Path)
         {r.key for r in MECHANISMS["closed_on_nothing"]} | \
         {r.key for m in MECHANISMS.values() for r in m}
     load_manifest(wt)
-    result = check(HarnessRepo(wt, "t"), champion, wt, ("tests",), run_tests=True,
-                   test_timeout_s=120)
+    result = gate(real, wt, champion, ("tests",))
     assert result.passed, result.reasons
 
 
@@ -189,7 +213,8 @@ def test_promoted_changes_are_not_reverted(repo: tuple[Path, str], tmp_path: Pat
     assert "Mechanism: none left to address" in git(wt, "log", "-1", "--format=%B")
 
 
-def test_protected_paths_are_respected(repo: tuple[Path, str], tmp_path: Path) -> None:
+def test_protected_paths_are_respected(real: HarnessRepo, repo: tuple[Path, str],
+                                       tmp_path: Path) -> None:
     wt, champion = repo
     ev = evidence(tmp_path, {"never_grasped": 7, "closed_on_nothing": 5})
     opt = MutateOptimizer()
@@ -197,8 +222,7 @@ def test_protected_paths_are_respected(repo: tuple[Path, str], tmp_path: Path) -
         git(wt, "reset", "-q", "--hard", champion)
         opt.propose(request(wt, champion, ev, seed=seed, protected_paths=("tests", "prompt.md")))
         assert changed(wt, champion) == ["harness.yaml"]
-        result = check(HarnessRepo(wt, "t"), champion, wt, ("tests", "prompt.md"),
-                       run_tests=False)
+        result = gate(real, wt, champion, ("tests", "prompt.md"), run_tests=False)
         assert result.passed, result.reasons
     for seed in range(4):  # a key-level protection
         git(wt, "reset", "-q", "--hard", champion)
@@ -305,23 +329,28 @@ def test_proposes_from_real_rollouts(tmp_path: Path, monkeypatch: pytest.MonkeyP
 
     monkeypatch.delenv("HEVO_PLUGINS", raising=False)
     reset_registry()
-    wt = tmp_path / "harness"
-    champion = init_harness(wt, "baseline")
+    init_harness(tmp_path / "harness", "baseline")
+    real = HarnessRepo(tmp_path / "harness", "t")
+    champion = real.resolve("main")
+    export = export_tree(real, champion, tmp_path / "trees")
+    mode = "bwrap" if shutil.which("bwrap") else "off"
     rollouts = []
     for c in (Case(task="lift", seed=0), Case(task="lift", seed=1)):
         job = RolloutJob(
-            case=c, harness_commit=champion, harness_dir=str(wt), run_dir=str(tmp_path),
+            case=c, harness_commit=champion, harness_dir=str(export.path), run_dir=str(tmp_path),
             record_path=str(tmp_path / "rollouts" / f"{c.slug}.json"),
             components={"simulator": {"type": "robosuite"}, "interface": {"type": "camera"},
                         "agent": {"type": "scripted"}},
-            time_limit_s=120, max_turns=200, seed=c.seed, max_frames=2)
-        rollouts.append(run_rollout(job))
+            time_limit_s=120, max_turns=200, seed=c.seed, max_frames=2, tree=export.tree,
+            sandbox={"mode": mode})
+        rollouts.append(run_rollout(job).rollout)
     ev = Evaluation(harness_commit=champion, case_set="train", rollouts=tuple(rollouts))
     manifest = build_evidence(ev, tmp_path, tmp_path / "evidence")
-    p = MutateOptimizer().propose(request(wt, champion, tmp_path / "evidence"))
-    assert p.detail["change_id"] in git(wt, "log", "-1", "--format=%s")
-    if manifest["signature_counts"]:
-        assert p.detail["mechanism"] != "exploration"
-    result = check(HarnessRepo(wt, "t"), champion, wt, ("tests",), run_tests=True,
-                   test_timeout_s=120)
+    with Workspace.create(real, champion, tmp_path / "ws") as ws:
+        wt = ws.path
+        p = MutateOptimizer().propose(request(wt, champion, tmp_path / "evidence"))
+        assert p.detail["change_id"] in git(wt, "log", "-1", "--format=%s")
+        if manifest["signature_counts"]:
+            assert p.detail["mechanism"] != "exploration"
+        result = gate(real, wt, champion, ("tests",))
     assert result.passed, result.reasons
