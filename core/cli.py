@@ -136,7 +136,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.live:
         from .live import live_session
 
-        live_ctx = live_session(lambda v: console.print(v.line(), markup=False))
+        # in the run's own folder, so `hevo serve RUN_DIR` can link the live views too
+        live_ctx = live_session(lambda v: console.print(v.line(), markup=False),
+                                d=spec.results_dir / "live")
     with live_ctx, RichReporter(console) as rep:
         result = Campaign(spec, reporter=rep, nodes=args.nodes).run()
     if result.stopped:
