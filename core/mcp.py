@@ -1,23 +1,48 @@
-"""The harness's tools over MCP: the same definitions the scripted agent calls in-process.
+"""The harness's tools over MCP: the same definitions the scripted agent calls over its channel.
 
-The rollout process keeps the simulator (and its GL context) on its own thread: the MCP server's
-event loop runs on a background thread and hands each ``tools/call`` to the thread that calls
-:meth:`ToolBridge.pump`. Schemas come from the tools' signatures and docstrings; pictures become
-MCP image content; a tool error is an MCP error result and the rollout goes on.
+The bridge serves any session-like object with exactly ``tool_specs()`` (a list of ``{name,
+description, input_schema}``), ``call(name, args) -> ToolResult`` and ``system_prompt``: the
+agent host's ``SessionProxy`` or an in-process ``AgentSession``. The MCP server's event loop runs
+on a background thread and hands each ``tools/call`` to the thread that calls
+:meth:`ToolBridge.pump`. Pictures become MCP image content; a tool error is an MCP error result
+and the rollout goes on.
+
+Over streamable HTTP the endpoint takes only requests that carry the rollout's own random bearer
+token (``Authorization: Bearer <ToolBridge.token>``), which only the rollout's agent CLI receives
+(in its environment or a private file, never on a command line). Any other request gets HTTP 401
+and is logged and counted (:attr:`ToolBridge.refused`, :attr:`ToolBridge.refused_calls`), so a
+local process that finds the port can neither list nor call the tools.
 """
 
 from __future__ import annotations
 
 import asyncio
 import base64
+import hmac
+import logging
 import queue
+import secrets
 import socket
 import threading
 from concurrent.futures import Future
-from typing import Any
+from typing import Any, Protocol
 
-from .session import AgentSession
 from .tools import ToolResult
+
+log = logging.getLogger("hevo.mcp")
+
+#: refused requests kept in detail (all are counted)
+REFUSED_KEPT = 50
+
+
+class ToolSession(Protocol):
+    """What the bridge uses of a session."""
+
+    system_prompt: str
+
+    def tool_specs(self) -> list[dict[str, Any]]: ...
+
+    def call(self, name: str, arguments: dict[str, Any] | None = None) -> ToolResult: ...
 
 MIME = {"png": "image/png", "jpg": "image/jpeg", "jpeg": "image/jpeg", "webp": "image/webp"}
 
@@ -34,24 +59,64 @@ def to_mcp_result(res: ToolResult) -> Any:
     return types.CallToolResult(content=content, is_error=res.is_error)
 
 
-def mcp_tools(session: AgentSession) -> list[Any]:
+def mcp_tools(session: ToolSession) -> list[Any]:
     import mcp_types as types
 
-    return [types.Tool(name=t.name, description=t.description, input_schema=t.input_schema)
-            for t in session.toolbox]
+    return [types.Tool(name=str(t["name"]), description=str(t.get("description") or ""),
+                       input_schema=dict(t.get("input_schema") or {"type": "object"}))
+            for t in session.tool_specs()]
+
+
+class _BearerGate:
+    """ASGI middleware: an HTTP request without ``Authorization: Bearer <token>`` gets 401."""
+
+    def __init__(self, app: Any, token: str, bridge: ToolBridge) -> None:
+        self.app = app
+        self.expected = f"Bearer {token}".encode()
+        self.bridge = bridge
+
+    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+        if scope.get("type") == "http":
+            auth = [v for k, v in scope.get("headers") or () if k.lower() == b"authorization"]
+            if len(auth) != 1 or not hmac.compare_digest(auth[0], self.expected):
+                self.bridge._refuse(scope, "no token" if not auth else "wrong token")
+                body = b"unauthorized: this MCP endpoint belongs to another rollout\n"
+                await send({"type": "http.response.start", "status": 401, "headers": [
+                    (b"content-type", b"text/plain"), (b"content-length", str(len(body)).encode()),
+                    (b"www-authenticate", b'Bearer realm="hevo"')]})
+                await send({"type": "http.response.body", "body": body})
+                return
+        await self.app(scope, receive, send)
 
 
 class ToolBridge:
     """Serve ``session``'s tools; execute calls on the thread that pumps."""
 
-    def __init__(self, session: AgentSession, name: str = "hevo") -> None:
+    def __init__(self, session: ToolSession, name: str = "hevo") -> None:
         self.session = session
         self.name = name
         self._calls: queue.Queue[tuple[str, dict[str, Any], Future[ToolResult]]] = queue.Queue()
         self._thread: threading.Thread | None = None
         self._server: Any = None
         self.url: str | None = None
+        #: the bearer token a client must send (fresh per bridge, i.e. per rollout)
+        self.token = secrets.token_urlsafe(32)
         self.calls_served = 0
+        #: requests refused for a missing or wrong token, and the first REFUSED_KEPT of them
+        self.refused = 0
+        self.refused_calls: list[dict[str, Any]] = []
+        self._refused_lock = threading.Lock()
+
+    def _refuse(self, scope: Any, reason: str) -> None:
+        client = scope.get("client")
+        entry = {"reason": reason, "method": scope.get("method"), "path": scope.get("path"),
+                 "client": f"{client[0]}:{client[1]}" if client else None}
+        with self._refused_lock:
+            self.refused += 1
+            if len(self.refused_calls) < REFUSED_KEPT:
+                self.refused_calls.append(entry)
+        log.warning("MCP endpoint %s refused a request (%s) from %s", self.url, reason,
+                    entry["client"])
 
     def _mcp_server(self, inline: bool) -> Any:
         import mcp_types as types
@@ -77,10 +142,12 @@ class ToolBridge:
 
     # ------------------------------------------------------------------ streamable HTTP
     def serve_http(self, host: str = "127.0.0.1") -> str:
-        """Start serving on a free loopback port; returns the endpoint URL (``.../mcp``)."""
+        """Start serving on a free loopback port; returns the endpoint URL (``.../mcp``). Clients
+        must send :attr:`token` as a bearer token."""
         import uvicorn
 
-        app = self._mcp_server(inline=False).streamable_http_app(host=host)
+        app = _BearerGate(self._mcp_server(inline=False).streamable_http_app(host=host),
+                          self.token, self)
         # IPPROTO_TCP, not 0: asyncio sets TCP_NODELAY only on sockets whose proto says TCP,
         # and accepted connections inherit it; without it every call waits ~40 ms (Nagle
         # against the client's delayed ACK)

@@ -1,7 +1,8 @@
 """The harness's tools over MCP, against a real robosuite scene and the viser interface: the
 SDK's client lists the tools, calls them, gets pictures back; tool errors are MCP errors and
 the rollout goes on. Streamable HTTP in this process (the test thread pumps the calls, as the
-rollout thread does), stdio in a child process (as a CLI agent spawns it)."""
+rollout thread does), stdio in a child process (as a CLI agent spawns it). Over HTTP only the
+rollout's bearer token opens the endpoint: anything else is a 401, counted and logged."""
 
 from __future__ import annotations
 
@@ -9,13 +10,16 @@ import asyncio
 import base64
 import concurrent.futures
 import importlib.util
+import json
 import os
 import re
-import statistics
+import socket
 import sys
 import textwrap
 import threading
 import time
+import urllib.error
+import urllib.request
 from pathlib import Path
 from typing import Any
 
@@ -55,6 +59,18 @@ def png_size(data: bytes) -> tuple[int, int]:
     return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
 
 
+def http_target(url: str, token: str) -> Any:
+    """A streamable-HTTP transport that sends ``token`` (built on the client's own loop)."""
+
+    def make() -> Any:
+        from mcp.client.streamable_http import create_mcp_http_client, streamable_http_client
+
+        client = create_mcp_http_client(headers={"Authorization": f"Bearer {token}"})
+        return streamable_http_client(url, http_client=client)
+
+    return make
+
+
 class Client:
     """The SDK's ``mcp.Client`` in one task on its own loop; ``call`` blocks while this thread
     pumps the bridge (the tools run here, on the thread that owns the simulator)."""
@@ -72,6 +88,8 @@ class Client:
         import mcp
 
         self._queue = asyncio.Queue()
+        if callable(target):
+            target = target()
         try:
             async with mcp.Client(target) as client:
                 ready.set_result(client)
@@ -134,7 +152,8 @@ def text(res: Any) -> str:
 
 def test_http_calls_do_not_stall_on_nagle() -> None:
     """The bridge's listening socket must say TCP, or asyncio leaves Nagle on and each call
-    waits ~40 ms for the client's delayed ACK."""
+    waits ~40 ms for the client's delayed ACK. Checked on the accepted connections themselves
+    (TCP_NODELAY), not by timing, so a loaded machine cannot fail it."""
     from hevo.core import AgentSession, Toolbox
     from hevo.core.mcp import ToolBridge
 
@@ -148,16 +167,89 @@ def test_http_calls_do_not_stall_on_nagle() -> None:
     session = AgentSession(toolbox=box, system_prompt="", instruction="", guide={},
                            max_turns=1000, time_limit_s=60, seed=0)
     bridge = ToolBridge(session)
-    client = Client(bridge.serve_http(), pump=bridge.pump)
+    client = Client(http_target(bridge.serve_http(), bridge.token), pump=bridge.pump)
     try:
-        times = []
-        for _ in range(15):
-            t = time.perf_counter()
+        for _ in range(3):
             assert client.call("ping").content[0].text == "pong"
-            times.append(time.perf_counter() - t)
-        assert statistics.median(times) < 0.03, f"median {statistics.median(times) * 1e3:.0f} ms"
+        conns = list(bridge._server.server_state.connections)
+        assert conns, "no open connection to inspect"
+        for conn in conns:
+            sock = conn.transport.get_extra_info("socket")
+            assert sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY), "Nagle is on"
     finally:
         client.close()
+        bridge.stop()
+
+
+class SpecSession:
+    """Exactly what the bridge may use of a session (the agent host's SessionProxy has the
+    same three members): no toolbox, no timeline."""
+
+    system_prompt = "Operate the fake arm."
+
+    def __init__(self) -> None:
+        self.calls: list[tuple[str, dict[str, Any]]] = []
+
+    def tool_specs(self) -> list[dict[str, Any]]:
+        return [{"name": "echo", "description": "Echoes its text.",
+                 "input_schema": {"type": "object", "properties": {"text": {"type": "string"}},
+                                  "required": ["text"]}}]
+
+    def call(self, name: str, arguments: dict[str, Any] | None = None) -> Any:
+        from hevo.core import ToolResult
+
+        self.calls.append((name, dict(arguments or {})))
+        return ToolResult(text=f"{name}: {(arguments or {}).get('text')}")
+
+
+def post(url: str, headers: dict[str, str]) -> int:
+    """A raw JSON-RPC ``tools/list`` (what a foreign local process would send); the status."""
+    body = json.dumps({"jsonrpc": "2.0", "id": 1, "method": "tools/list", "params": {}}).encode()
+    req = urllib.request.Request(url, data=body, method="POST", headers={
+        "content-type": "application/json", "accept": "application/json, text/event-stream",
+        **headers})
+    try:
+        with urllib.request.urlopen(req, timeout=30) as r:
+            return int(r.status)
+    except urllib.error.HTTPError as e:
+        return int(e.code)
+
+
+def test_http_needs_the_rollout_s_bearer_token(caplog: pytest.LogCaptureFixture) -> None:
+    from hevo.core.mcp import ToolBridge
+
+    session = SpecSession()
+    bridge = ToolBridge(session)  # type: ignore[arg-type]
+    other = ToolBridge(SpecSession())  # type: ignore[arg-type]
+    url = bridge.serve_http()
+    assert bridge.token != other.token and len(bridge.token) >= 32
+    try:
+        with caplog.at_level("WARNING", logger="hevo.mcp"):
+            assert post(url, {}) == 401
+            assert post(url, {"Authorization": "Bearer " + other.token}) == 401
+            assert post(url, {"Authorization": bridge.token}) == 401  # not a bearer header
+            assert post(url, {"Authorization": "Bearer " + bridge.token + "x"}) == 401
+        assert bridge.refused == 4
+        assert [r["reason"] for r in bridge.refused_calls] == ["no token"] + ["wrong token"] * 3
+        assert all(r["client"].startswith("127.0.0.1:") and r["path"] == "/mcp"
+                   for r in bridge.refused_calls)
+        assert sum("refused a request" in r.getMessage() for r in caplog.records) == 4
+        assert bridge.token not in caplog.text
+        # a wrong token with the SDK's own client: it cannot even initialise
+        with pytest.raises(Exception):  # noqa: B017 - whatever the SDK raises for a 401
+            Client(http_target(url, other.token), pump=bridge.pump).list_tools()
+        assert bridge.refused > 4 and session.calls == []
+        client = Client(http_target(url, bridge.token), pump=bridge.pump)
+        try:
+            tools = client.list_tools().tools
+            assert [t.name for t in tools] == ["echo"]
+            assert tools[0].input_schema["required"] == ["text"]
+            res = client.call("echo", {"text": "hi"})
+            assert text(res) == "echo: hi" and not res.is_error
+        finally:
+            client.close()
+        assert session.calls == [("echo", {"text": "hi"})] and bridge.calls_served == 1
+    finally:
         bridge.stop()
 
 
@@ -177,7 +269,7 @@ def http_rollout() -> Any:
     session = session_for(controls)
     bridge = ToolBridge(session)
     url = bridge.serve_http()
-    client = Client(url, pump=bridge.pump)
+    client = Client(http_target(url, bridge.token), pump=bridge.pump)
     yield session, bridge, client, scene
     client.close()
     bridge.stop()
@@ -191,7 +283,7 @@ def http_rollout() -> Any:
 def test_lists_the_harness_tools_with_schemas_from_signatures(http_rollout: Any) -> None:
     session, _, client, _ = http_rollout
     tools = {t.name: t for t in client.list_tools().tools}
-    assert list(tools) == session.toolbox.names()
+    assert list(tools) == [t["name"] for t in session.tool_specs()]
     mv = tools["move_target"]
     assert set(mv.input_schema["properties"]) == {"dx", "dy", "dz"}
     assert mv.input_schema["properties"]["dx"]["type"] == "number"
