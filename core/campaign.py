@@ -9,7 +9,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import fcntl
-import hashlib
 import json
 import shutil
 import time
@@ -46,6 +45,7 @@ from .models import (
     Usage,
 )
 from .plugins import Registry, registry
+from .seeding import rollout_seed, stable_seed
 from .spec import CampaignSpec, dump_resolved
 
 #: spec fields that may change between runs of one campaign
@@ -76,18 +76,6 @@ class NullReporter:
 
     def message(self, text: str) -> None:
         pass
-
-
-def stable_seed(*parts: object) -> int:
-    h = hashlib.sha256("\x1f".join(str(p) for p in parts).encode()).digest()
-    return int.from_bytes(h[:4], "big")
-
-
-def rollout_seed(spec_seed: int, case_set: str, tree: str, case: Case) -> int:
-    """The one seeding rule of a rollout's noise (``hevo run``, ``hevo eval`` and ``hevo try``):
-    by the harness's content (its tree), not its commit id, so the same harness on the same
-    case draws the same noise in any campaign and any command."""
-    return stable_seed(spec_seed, case_set, tree, case.key)
 
 
 @dataclass

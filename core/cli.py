@@ -246,9 +246,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
 def cmd_try(args: argparse.Namespace) -> int:
     from rich.console import Console
 
-    from .live import try_case, try_out_dir
     from .models import Case
     from .spec import load_spec
+    from .trial import try_case, try_out_dir
 
     console = Console(highlight=False)
     out = args.out or try_out_dir(load_spec(args.spec).results_dir, Case.parse(args.case))

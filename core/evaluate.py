@@ -226,8 +226,8 @@ def evaluate_grid(spec_path: Path, harness_refs: Sequence[str] | None = None,
         reporter: optional object with ``message(str)`` and ``rollout_finished(label, r)``.
         labels: row labels for the harnesses (default: the refs as given).
     """
-    from .campaign import rollout_seed
     from .harness import HarnessRepo
+    from .seeding import rollout_seed
 
     reg = reg or registry()
     spec = load_spec(spec_path, registry=reg)

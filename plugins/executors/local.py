@@ -17,7 +17,8 @@ from dataclasses import dataclass
 from multiprocessing.connection import Connection, wait
 from typing import Any
 
-from hevo.core import Executor, ExitReason, PluginConfig, Rollout, RolloutJob, RolloutOutcome
+from hevo.core import Executor, ExitReason, PluginConfig, RolloutJob, RolloutOutcome
+from hevo.core.worker import failed_outcome, should_retry
 from pydantic import Field
 
 
@@ -36,7 +37,7 @@ def _worker_main(conn: Connection) -> None:
     os.setsid()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the driver decides; Ctrl-C reaches it alone
     threading.Thread(target=_orphan_watch, args=(parent,), daemon=True).start()
-    from hevo.core.rollout import run_rollout, world
+    from hevo.core.worker import run_rollout, world
 
     while True:
         try:
@@ -111,15 +112,11 @@ class LocalExecutor(Executor):
         def fail(slot: _Slot, reason: ExitReason, error: str) -> None:
             assert slot.job is not None
             job = slot.job
-            if reason == ExitReason.infra_error and slot.attempt <= job.retries:
+            if should_retry(reason, slot.attempt, job.retries):
                 queue.appendleft((job, slot.attempt + 1))
                 return
-            r = Rollout(case=job.case, harness_commit=job.harness_commit,
-                        agent=job.components["agent"]["type"], success=False, exit_reason=reason,
-                        error=error, attempts=slot.attempt,
-                        wall_s=round(time.monotonic() - slot.started, 3),
-                        campaign=job.campaign, label=job.label, tree=job.tree)
-            finish(job, RolloutOutcome(rollout=r))
+            finish(job, failed_outcome(job, reason, error, attempts=slot.attempt,
+                                       wall_s=time.monotonic() - slot.started))
 
         try:
             while queue or busy:
@@ -164,8 +161,7 @@ class LocalExecutor(Executor):
                         if isinstance(msg, RolloutOutcome):
                             busy.remove(s)
                             r = msg.rollout
-                            if (r.exit_reason == ExitReason.infra_error
-                                    and s.attempt <= s.job.retries):
+                            if should_retry(r.exit_reason, s.attempt, s.job.retries):
                                 queue.appendleft((s.job, s.attempt + 1))
                             else:
                                 if s.attempt > 1:

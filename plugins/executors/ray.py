@@ -39,11 +39,11 @@ from hevo.core import (
     ExitReason,
     PluginConfig,
     PluginError,
-    Rollout,
     RolloutJob,
     RolloutOutcome,
     TimelineEvent,
 )
+from hevo.core.worker import failed_outcome, should_retry
 from pydantic import Field
 
 #: environment variables the workers need to find the same plugins as the driver
@@ -183,7 +183,7 @@ def rollout_task(job: RolloutJob, harness: bytes, digest: str) -> Iterator[dict[
 
     yield {"pid": os.getpid(), "node": ray.get_runtime_context().get_node_id(),
            "host": socket.gethostname()}
-    from hevo.core.rollout import run_rollout
+    from hevo.core.worker import run_rollout
 
     root = unpack_tree(harness, digest)
     # the worker writes nothing: the outcome (rollout + frame bytes) goes back to the driver
@@ -195,7 +195,7 @@ def probe_task(components: dict[str, dict[str, Any]]) -> dict[str, Any]:
     import sys
 
     from hevo.core import __version__
-    from hevo.core.plugins import registry
+    from hevo.core.worker import registry
 
     reg = registry()
     return {"hevo": __version__, "python": sys.version.split()[0],
@@ -462,16 +462,13 @@ class RayExecutor(Executor):
             self.lost.append({"label": t.job.label, "case": t.job.case.key,
                               "attempt": t.attempt, "pid": t.pid, "where": t.where,
                               "error": why})
-            if t.attempt <= retries(t.job):
+            if should_retry(ExitReason.infra_error, t.attempt, retries(t.job)):
                 queue.appendleft((t.job, t.attempt + 1))
                 return
-            r = Rollout(case=t.job.case, harness_commit=t.job.harness_commit,
-                        agent=t.job.components["agent"]["type"], success=False,
-                        exit_reason=ExitReason.infra_error,
-                        error="\n".join(notes.pop(t.job.record_path, [])),
-                        attempts=t.attempt, wall_s=round(time.monotonic() - t.submitted, 3),
-                        campaign=t.job.campaign, label=t.job.label, tree=t.job.tree)
-            finish(t.job, RolloutOutcome(rollout=r))
+            finish(t.job, failed_outcome(t.job, ExitReason.infra_error,
+                                         "\n".join(notes.pop(t.job.record_path, [])),
+                                         attempts=t.attempt,
+                                         wall_s=time.monotonic() - t.submitted))
 
         def landed(t: _Task, msg: dict[str, Any]) -> None:
             outcome = msg["outcome"]
@@ -479,7 +476,7 @@ class RayExecutor(Executor):
                 lost(t, "the task returned no rollout")
                 return
             r = outcome.rollout
-            if r.exit_reason == ExitReason.infra_error and t.attempt <= retries(t.job):
+            if should_retry(r.exit_reason, t.attempt, retries(t.job)):
                 first = (r.error or "").strip().splitlines()[:1]
                 lost(t, "rollout ended in infra_error: " + (first[0] if first else "?"))
                 return
@@ -532,17 +529,13 @@ class RayExecutor(Executor):
                     if now >= t.deadline:
                         ray.cancel(gen, force=True)
                         del flying[gen]
-                        r = Rollout(case=t.job.case, harness_commit=t.job.harness_commit,
-                                    agent=t.job.components["agent"]["type"], success=False,
-                                    exit_reason=ExitReason.time_limit, attempts=t.attempt,
-                                    error="\n".join([
-                                        *notes.pop(t.job.record_path, []),
-                                        f"cancelled after {t.job.time_limit_s:g} s "
-                                        f"(+{self.config.grace_s:g} s grace): rollout time "
-                                        f"limit; worker {t.where} killed"]),
-                                    wall_s=round(now - (t.started or t.submitted), 3),
-                                    campaign=t.job.campaign, label=t.job.label, tree=t.job.tree)
-                        finish(t.job, RolloutOutcome(rollout=r))
+                        finish(t.job, failed_outcome(
+                            t.job, ExitReason.time_limit, "\n".join([
+                                *notes.pop(t.job.record_path, []),
+                                f"cancelled after {t.job.time_limit_s:g} s "
+                                f"(+{self.config.grace_s:g} s grace): rollout time "
+                                f"limit; worker {t.where} killed"]),
+                            attempts=t.attempt, wall_s=now - (t.started or t.submitted)))
         except BaseException:
             for gen in flying:
                 try:

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from hevo.core import live
+from hevo.core import live, trial
 
 
 def _worker_announces(d: str, case: str) -> None:
@@ -139,7 +139,7 @@ def test_try_runs_one_rollout_with_the_live_view_and_keeps_its_frames(
         assert v.case == "lift:7" and v.label == "try"
 
     out = tmp_path / "try"
-    r = live.try_case(spec, "lift:7", out_dir=out, on_view=on_view)
+    r = trial.try_case(spec, "lift:7", out_dir=out, on_view=on_view)
     assert served and b"<html" in served[0].lower(), "no live view while the rollout ran"
     assert r.case.key == "lift:7" and r.exit_reason == "done", (r.exit_reason, r.error)
     record = json.loads((out / "rollouts" / "try" / "lift__7.json").read_text())
@@ -160,6 +160,6 @@ def test_try_rejects_a_bad_case(tmp_path: Path, fake_campaign: Any) -> None:
 
     fc = fake_campaign()
     with pytest.raises(HevoError, match="TASK:SEED"):
-        live.try_case(fc.spec_path, "lift", out_dir=tmp_path / "t")
+        trial.try_case(fc.spec_path, "lift", out_dir=tmp_path / "t")
     with pytest.raises(HevoError, match="unknown task"):
-        live.try_case(fc.spec_path, "lfit:1", out_dir=tmp_path / "t")
+        trial.try_case(fc.spec_path, "lfit:1", out_dir=tmp_path / "t")
