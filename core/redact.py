@@ -9,9 +9,10 @@ Two kinds of secret are removed from text and from JSON-like data (nested dicts 
   (``*_TOKEN``, ``*PASSWORD*``, ``*SECRET*``, ``api_key``, ...);
 - **the values of this process's secret environment variables**: every variable whose name looks
   secret (``*KEY*``, ``*TOKEN*``, ``*SECRET*``, ``*PASSWORD*``, ``*CREDENTIAL*``, ``*AUTH*``, ...)
-  and whose value has 8 characters or more, in the forms a harness could print it: as is, JSON- or
-  repr-escaped, URL-encoded, hex, and base64 (standard or URL-safe, at any byte alignment, so a
-  value inside a longer base64 blob, such as ``Basic base64(user:pass)``, is found too).
+  and whose value has 8 characters or more, in the forms a harness could print it: as is, JSON-
+  or repr-escaped, reversed, URL-encoded, hex, and base64 (standard or URL-safe, at any byte
+  alignment, so a value inside a longer base64 blob, such as ``Basic base64(user:pass)``, is
+  found too).
 
 A secret is replaced by ``[REDACTED:<what>]`` (for an environment value, ``<what>`` is the
 variable's name, never its value). Redaction is idempotent and never lengthens a value that holds
@@ -186,12 +187,12 @@ def is_secret_name(name: str) -> bool:
 
 
 def encoded_forms(value: str) -> list[str]:
-    """The forms in which ``value`` may reach a file: as is, escaped, URL-encoded, hex and
-    base64 (each alignment's part determined by the value alone). Forms shorter than
+    """The forms in which ``value`` may reach a file: as is, escaped, reversed, URL-encoded, hex
+    and base64 (each alignment's part determined by the value alone). Forms shorter than
     :data:`MIN_SECRET_CHARS` are left out."""
     raw = value.encode()
     forms = [value, json.dumps(value)[1:-1], json.dumps(value, ensure_ascii=False)[1:-1],
-             repr(value)[1:-1]]
+             repr(value)[1:-1], value[::-1]]
     for q in (quote(value, safe=""), quote_plus(value, safe=""), quote(value)):
         forms += [q, re.sub(r"%[0-9A-F]{2}", lambda m: m.group(0).lower(), q)]
     forms += [raw.hex(), raw.hex().upper()]

@@ -137,6 +137,7 @@ VALUE = 'pa$$ w/rd+"é1234'  # needs escaping in JSON, repr and URLs; non-ASCII;
     ("quote_plus", "https://h/?q=" + quote_plus(VALUE)),
     ("quote_lower", quote(VALUE, safe="").lower()),
     ("hex", VALUE.encode().hex()),
+    ("reversed", "eulav " + VALUE[::-1]),
     ("base64", base64.b64encode(VALUE.encode()).decode()),
     ("base64_in_basic_auth", "Basic " + base64.b64encode(b"user:" + VALUE.encode()).decode()),
     ("base64_offset_2", base64.b64encode(b"ab" + VALUE.encode() + b"tail").decode()),
