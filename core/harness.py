@@ -259,6 +259,8 @@ def git_argv(repo: Path, *args: str, file_protocol: bool = False) -> list[str]:
     where = _workspace_of(Path(repo))
     if where is not None:  # a workspace's config and links are the optimizer's: reset them
         sanitize_workspace(where)
+        # a sandbox run as root hands the workspace to a uid of its own while it runs
+        flags += ["-c", f"safe.directory={where}"]
         loc = ["--git-dir", str(where / ".git"), "--work-tree", str(where), "-C", str(repo)]
     else:
         loc = ["-C", str(repo)]
@@ -740,11 +742,16 @@ _WORKSPACES: set[Path] = set()
 _REF = re.compile(r"^refs/(?:[A-Za-z0-9_][A-Za-z0-9._-]*/)*[A-Za-z0-9_][A-Za-z0-9._-]*$")
 _OID = re.compile(r"^(?:[0-9a-f]{40}|[0-9a-f]{64})$")
 _LOOSE = re.compile(r"^[0-9a-f]{2}$")
+#: the whole config of a workspace, rewritten before each git command hevo runs there (an
+#: identity, so an optimizer's own ``git commit`` works in its sandbox)
 _WORKSPACE_CONFIG = """[core]
 \trepositoryformatversion = 0
 \tfilemode = true
 \tbare = false
 \tlogallrefupdates = true
+[user]
+\tname = hevo optimizer
+\temail = optimizer@hevo.local
 """
 #: neutralises the attributes a tree may carry (filters, eol and encoding conversion) in the
 #: workspace's checkouts: $GIT_DIR/info/attributes wins over .gitattributes
@@ -874,10 +881,13 @@ class Workspace:
     the repair try (the Optimizer contract: amend it, or reset and commit again).
     """
 
-    def __init__(self, repo: HarnessRepo, champion: str, path: Path) -> None:
+    def __init__(self, repo: HarnessRepo, champion: str, path: Path,
+                 start: str | None = None) -> None:
         self.repo = repo
         self.champion = champion
         self.path = path
+        #: the commit checked out at creation (the champion when ``start`` cannot be)
+        self.start = start or champion
 
     @classmethod
     def create(cls, repo: HarnessRepo, champion: str, where: Path,
@@ -891,7 +901,7 @@ class Workspace:
             remove_tree(where)
         where.parent.mkdir(parents=True, exist_ok=True)
         git(where.parent, "init", "-q", "--template=", str(where))
-        ws = cls(repo, champion, where)
+        ws = cls(repo, champion, where, start)
         _WORKSPACES.add(where)
         try:
             sanitize_workspace(where)
@@ -899,7 +909,15 @@ class Workspace:
             git(where, "fetch", "-q", "--no-tags", "--no-write-fetch-head",
                 "--no-recurse-submodules", str(Path(repo.path).resolve()), *wants,
                 f"+refs/hevo/{repo.campaign}/*:refs/hevo/{repo.campaign}/*", file_protocol=True)
-            git(where, "checkout", "-q", "--detach", start or champion)
+            try:
+                git(where, "checkout", "-q", "--detach", start or champion)
+            except HarnessError:
+                if not start or start == champion:
+                    raise
+                # a failed attempt git will not check out (a '.GIT' or '..' entry, say): the
+                # repair starts from the champion rather than wedging every resume
+                git(where, "checkout", "-q", "-f", "--detach", champion)
+                ws.start = champion
         except BaseException:
             ws.close()
             raise

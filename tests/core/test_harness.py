@@ -387,6 +387,40 @@ def test_head_imports_the_optimizers_commit_as_objects_only(repo: HarnessRepo, c
         assert again.git("rev-parse", "HEAD") == sha  # a resumed repair starts there
 
 
+def test_a_repair_resumes_from_the_champion_when_git_cannot_check_out_the_attempt(
+        repo: HarnessRepo, champion: str, tmp_path: Path) -> None:
+    """A failed attempt holding a '.GIT' entry (git refuses to check it out) must not wedge
+    every resume: the workspace starts at the champion instead."""
+    cfg = git_run(repo.path, "hash-object", "-w", "--stdin", input=b"[core]\n").stdout.strip()
+    sub = git_run(repo.path, "mktree", input=b"100644 blob " + cfg + b"\tconfig\n").stdout
+    ents = git_run(repo.path, "ls-tree", champion).stdout + b"040000 tree " + sub.strip() + \
+        b"\t.GIT\n"
+    tree = git_run(repo.path, "mktree", input=ents).stdout.decode().strip()
+    bad = git(repo.path, "commit-tree", tree, "-p", champion, "-m", "hostile")
+    with Workspace.create(repo, champion, tmp_path / "ws", start=bad) as ws:
+        assert ws.start == champion and ws.git("rev-parse", "HEAD") == champion
+        assert not (ws.path / ".GIT").exists()
+    with Workspace.create(repo, champion, tmp_path / "ws") as ws:
+        assert ws.start == champion
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="chown needs root")
+def test_a_workspace_handed_to_another_uid(repo: HarnessRepo, champion: str,
+                                           tmp_path: Path) -> None:
+    """As root, the sandbox runs the optimizer as a uid of its own and hands it the workspace;
+    hevo's git still works there (git would otherwise refuse a repository of another owner)."""
+    with Workspace.create(repo, champion, tmp_path / "ws") as ws:
+        (ws.path / "NOTES.md").write_text("n\n")
+        for dirpath, dirnames, filenames in os.walk(ws.path):
+            for n in (*dirnames, *filenames):
+                os.lchown(os.path.join(dirpath, n), 54321, 54321)
+        os.chown(ws.path, 54321, 54321)
+        ws.git("add", "-A")
+        ws.git("commit", "-q", "-m", "as another uid")
+        sha = ws.head()
+        assert repo.parents(sha) == [champion]
+
+
 def test_head_is_read_without_git(repo: HarnessRepo, champion: str, tmp_path: Path) -> None:
     with Workspace.create(repo, champion, tmp_path / "ws") as ws:
         gd = ws.path / ".git"
