@@ -1,8 +1,8 @@
 """The plugin registry: a typed facade over pluggy so the rest of hevo never calls raw hooks.
 
 Builtins (``hevo.plugins.builtin``) are registered exactly like third-party plugins, which arrive
-through the ``hevo`` entry-point group. ``HEVO_DISABLE_PLUGINS=a,b`` blocks named entry points
-(or distributions); ``HEVO_DISABLE_PLUGIN_AUTOLOAD=1`` loads builtins only;
+through the ``hevo`` entry-point group. ``HEVO_DISABLE_PLUGINS=a,b`` blocks named entry points,
+distributions or plugins (``name`` or ``kind:name``; a name that blocks nothing is an error); ``HEVO_DISABLE_PLUGIN_AUTOLOAD=1`` loads builtins only;
 ``HEVO_PLUGINS=module,module`` registers plugin modules that are not packaged (worker processes
 inherit it, so a local plugin works in rollouts too).
 """
@@ -43,11 +43,16 @@ class PluginInfo:
     version: str
 
 
+def _blocked() -> set[str]:
+    return {b.strip() for b in os.environ.get("HEVO_DISABLE_PLUGINS", "").split(",") if b.strip()}
+
+
 class Registry:
     def __init__(self, autoload: bool | None = None, extra: list[Any] | None = None) -> None:
         self.pm = pluggy.PluginManager(GROUP)
         self.pm.add_hookspecs(hookspecs)
         self._sources: dict[int, tuple[str, str, str]] = {}
+        self._blocked_used: set[str] = set()
         from hevo.plugins import builtin
 
         self._register(builtin, "hevo.plugins.builtin", "hevo", _version("hevo"))
@@ -66,6 +71,7 @@ class Registry:
         for obj in extra or []:
             self._register(obj, getattr(obj, "__name__", repr(obj)), "(in-process)", "")
         self._by_kind = self._collect()
+        self._block_plugins(_blocked())
 
     def _register(self, obj: Any, source: str, dist: str, version: str) -> None:
         try:
@@ -84,11 +90,12 @@ class Registry:
         self._sources[id(obj)] = (source, dist, version)
 
     def _load_entry_points(self) -> None:
-        blocked = {b.strip() for b in os.environ.get("HEVO_DISABLE_PLUGINS", "").split(",")
-                   if b.strip()}
+        blocked = _blocked()
         for ep in entry_points(group=GROUP):
             dist = ep.dist.name if ep.dist else "?"
-            if ep.name in blocked or dist in blocked or ep.value in blocked:
+            hit = blocked & {ep.name, dist, ep.value}
+            if hit:
+                self._blocked_used |= hit
                 continue
             if ep.value == "hevo.plugins.builtin":
                 continue
@@ -130,6 +137,22 @@ class Registry:
                             f"({dist}). Rename one, or block one with HEVO_DISABLE_PLUGINS")
                     out[kind][cls.name] = PluginInfo(kind, cls.name, cls, source, dist, version)
         return out
+
+    def _block_plugins(self, blocked: set[str]) -> None:
+        """``HEVO_DISABLE_PLUGINS`` also takes plugin names (``name`` or ``kind:name``); a name
+        that blocks nothing is an error, never a silent no-op."""
+        for name in sorted(blocked - self._blocked_used):
+            kind, _, pname = name.rpartition(":")
+            hits = [(k, pname) for k in self._by_kind if (not kind or k == kind)
+                    and pname in self._by_kind[k]]
+            if not hits:
+                eps = sorted({ep.name for ep in entry_points(group=GROUP)}
+                             | {f"{k}:{n}" for k in self._by_kind for n in self._by_kind[k]})
+                raise PluginError(f"HEVO_DISABLE_PLUGINS names {name!r}, which is no installed "
+                                  "plugin entry point, distribution or plugin. "
+                                  f"{suggest(name, eps)}Available: {', '.join(eps)}")
+            for k, n in hits:
+                del self._by_kind[k][n]
 
     def names(self, kind: str) -> list[str]:
         return sorted(self._by_kind[kind])

@@ -229,9 +229,12 @@ def test_disable_plugins_blocks_an_entry_point(site: Path,
                                                monkeypatch: pytest.MonkeyPatch) -> None:
     ep, dist, _ = make_dist(site, PLUGIN_BODY.format(name="blocked"))
     assert "blocked" in Registry().names("selector")
-    for value in (ep, dist, f"other, {ep}"):
+    for value in (ep, dist, f" {ep} ,"):
         monkeypatch.setenv("HEVO_DISABLE_PLUGINS", value)
         assert "blocked" not in Registry().names("selector")
+    monkeypatch.setenv("HEVO_DISABLE_PLUGINS", f"other, {ep}")  # a typo is an error, not ignored
+    with pytest.raises(PluginError, match="names 'other'"):
+        Registry()
 
 
 def test_disable_autoload(site: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -394,3 +397,15 @@ def test_third_party_package(tmp_path: Path, fake_campaign: Callable[..., FakeCa
                          env={**os.environ, **env}, timeout=300)
     assert res.returncode == 0, res.stdout + res.stderr
     assert " passed" in res.stdout
+
+
+def test_disable_plugins_takes_plugin_names_and_refuses_unknown_ones(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("HEVO_DISABLE_PLUGINS", "selector:paired_test,unconditional")
+    reg = Registry()
+    assert "paired_test" not in reg.names("selector")
+    assert "unconditional" not in reg.names("selector")
+    assert "champion_challenger" in reg.names("selector")
+    monkeypatch.setenv("HEVO_DISABLE_PLUGINS", "champion-challenger")
+    with pytest.raises(PluginError, match="Did you mean 'selector:champion_challenger'"):
+        Registry()
