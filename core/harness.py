@@ -313,10 +313,13 @@ class HarnessRepo:
     def __init__(self, path: Path, campaign: str) -> None:
         self.path = path
         self.campaign = campaign
-        proc = git_run(path, "rev-parse", "--show-toplevel", check=False) \
-            if path.is_dir() else None
-        top = proc.stdout.decode(errors="surrogateescape").strip() if proc and \
-            proc.returncode == 0 else ""
+        # the folder itself must be the repository (its top, or a bare one), never a folder
+        # inside another repository
+        top = ""
+        if path.is_dir():
+            bare = git(path, "rev-parse", "--is-bare-repository", check=False)
+            where = "--absolute-git-dir" if bare == "true" else "--show-toplevel"
+            top = git(path, "rev-parse", where, check=False) if bare else ""
         if not top or Path(top).resolve() != path.resolve():
             raise HarnessError(f"{path} is not a git repository (fix: run `hevo init {path}`)")
 

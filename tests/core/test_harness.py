@@ -208,6 +208,21 @@ def test_harness_repo_refuses_a_folder_that_is_no_repository(tmp_path: Path) -> 
         HarnessRepo(tmp_path, "c")
 
 
+def test_a_bare_harness_repository_works(repo: HarnessRepo, champion: str,
+                                         tmp_path: Path) -> None:
+    git(tmp_path, "clone", "-q", "--bare", str(repo.path), str(tmp_path / "b.git"),
+        file_protocol=True)
+    bare = HarnessRepo(tmp_path / "b.git", "c")
+    assert export_tree(bare, champion, tmp_path / "trees").tree == repo.tree(champion)
+    with Workspace.create(bare, champion, tmp_path / "ws") as ws:
+        (ws.path / "NOTES.md").write_text("n\n")
+        ws.git("add", "-A")
+        ws.git("commit", "-q", "-m", "n")
+        assert bare.parents(ws.head()) == [champion]
+    with pytest.raises(HarnessError, match="is not a git repository"):
+        HarnessRepo(tmp_path / "b.git" / "refs", "c")
+
+
 # --------------------------------------------------------------------------- exports
 
 
