@@ -208,7 +208,7 @@ def check(repo: HarnessRepo, champion: str, commit: str, protected: tuple[str, .
         what = "drops" if manifest.tests is None else f"moves them to {manifest.tests!r}"
         v.fail("tests_moved", f"{MANIFEST}: the champion's tests are in {before!r} and this "
                f"commit {what}; the tests folder cannot be dropped, renamed or redirected")
-    allowed = {safe_relpath(p, "allow_root_files") for p in gate_cfg.allow_root_files}
+    allowed = {str(PurePosixPath(p)) for p in gate_cfg.allow_root_files}
     dirs = _collection_dirs(manifest.tests or before)
     bad = [p for p in changed if PurePosixPath(p).name in PYTEST_FILES
            and str(PurePosixPath(p).parent) in dirs and p not in allowed]

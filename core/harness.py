@@ -306,6 +306,9 @@ def git_popen(repo: Path, *args: str) -> subprocess.Popen[bytes]:
                             env=git_env(_ceiling(repo)))
 
 
+_OID = re.compile(r"^(?:[0-9a-f]{40}|[0-9a-f]{64})$")
+
+
 class HarnessRepo:
     """Plumbing on the user's harness repository. Everything hevo writes is namespaced by the
     campaign name."""
@@ -399,8 +402,11 @@ class HarnessRepo:
         return None
 
     def has_commit(self, sha: str) -> bool:
-        return git_run(self.path, "cat-file", "-e", f"{sha}^{{commit}}",
-                       check=False).returncode == 0
+        """True when ``sha`` is the id of a commit object here (not a tag or a name)."""
+        if not _OID.match(sha):
+            return False
+        proc = git_run(self.path, "cat-file", "-t", sha, check=False)
+        return proc.returncode == 0 and proc.stdout.strip() == b"commit"
 
     # worktrees (transitional: core/campaign.py and core/evaluate.py still use them; the
     # optimizer gets a Workspace and rollouts an export_tree, which replace these)
@@ -743,7 +749,6 @@ def export_tree(repo: Path | HarnessRepo, commit: str, dest_root: Path,
 
 _WORKSPACES: set[Path] = set()
 _REF = re.compile(r"^refs/(?:[A-Za-z0-9_][A-Za-z0-9._-]*/)*[A-Za-z0-9_][A-Za-z0-9._-]*$")
-_OID = re.compile(r"^(?:[0-9a-f]{40}|[0-9a-f]{64})$")
 _LOOSE = re.compile(r"^[0-9a-f]{2}$")
 #: the whole config of a workspace, rewritten before each git command hevo runs there (an
 #: identity, so an optimizer's own ``git commit`` works in its sandbox)

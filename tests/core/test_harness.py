@@ -454,6 +454,20 @@ def test_head_is_read_without_git(repo: HarnessRepo, champion: str, tmp_path: Pa
             ws.head()
 
 
+def test_a_head_that_names_a_tag_object_is_not_a_commit(repo: HarnessRepo, champion: str,
+                                                        tmp_path: Path) -> None:
+    with Workspace.create(repo, champion, tmp_path / "ws") as ws:
+        (ws.path / "A.md").write_text("a\n")
+        ws.git("add", "-A")
+        ws.git("commit", "-q", "-m", "a")
+        ws.git("tag", "-a", "-m", "t", "t1")
+        tag = ws.git("rev-parse", "t1")
+        (ws.path / ".git" / "HEAD").write_text(tag + "\n")
+        with pytest.raises(HarnessError, match="is not a commit"):
+            ws.head()
+        assert not repo.has_commit(tag)
+
+
 def test_a_forged_object_is_not_imported(repo: HarnessRepo, champion: str,
                                          tmp_path: Path) -> None:
     """A loose object whose content is another commit's: the import hashes every object again,
