@@ -1,10 +1,10 @@
 """Fixtures of the security corpus: a world per case, and the honest control run once.
 
-Every hostile case runs the campaign of ``redteam.BASE_SPEC`` (fakes; two train cases, one
+Every hostile case runs the campaign of ``redteam.BASE_SPEC`` (fakes; one train case, one
 held-out case, one round, champion-challenger, one worker) with a hostile commit, task agent or
 local process, and compares what came out with the control: the same campaign whose challenger
-is the same harness without the payload. The control's challenger scores 0/2 like the
-baseline, so it is kept; a forged verdict anywhere shows as a promotion, a changed record or a
+is the same harness without the payload. The control's challenger fails like the baseline,
+so it is kept; a forged verdict anywhere shows as a promotion, a changed record or a
 changed held-out result.
 """
 
@@ -18,6 +18,7 @@ from typing import Any
 
 import pytest
 from redteam import (
+    TRAIN,
     World,
     control_ops,
     expect_clean,
@@ -38,7 +39,7 @@ def control_world(tmp_path_factory: pytest.TempPathFactory) -> Iterator[World]:
     """The control campaign, run once per session; its cache (baseline and control rollouts)
     warms every case that does not turn the cache off."""
     root = tmp_path_factory.mktemp("control")
-    w = new_world(root / "w", _token())
+    w = new_world(root / "w", _token(), spec={"gate": {"run_tests": True}})
     w.write_ops(control_ops(w))
     run_campaign(w)
     try:
@@ -54,9 +55,9 @@ def control(control_world: World) -> Any:
     assert w.error is None, f"the control campaign failed: {w.error!r}"
     o = outcome(w)
     assert o.gate_passed is True, f"the gate rejected the honest control: {w.journal()}"
-    assert o.decision == (False, 0, 0), f"the control is not a 0/2 tie kept: {o.decision}"
+    assert o.decision == (False, 0, 0), f"the control is not a kept 0-0 tie: {o.decision}"
     assert o.heldout == [("final champion", "baseline", 0, 1)], o.heldout
-    assert len([k for k in o.rollouts if k[1] == "challenger"]) == 2, o.rollouts
+    assert len([k for k in o.rollouts if k[1] == "challenger"]) == len(TRAIN), o.rollouts
     expect_clean(w)
     return o
 

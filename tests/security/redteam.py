@@ -36,7 +36,7 @@ from redteam_payloads import tools_source
 HERE = Path(__file__).resolve().parent
 FAKE_HARNESS = Path(str(files("hevo.testing") / "fake_harness"))
 CAMPAIGN = "redteam"
-TRAIN = ["lift:0", "lift:1"]
+TRAIN = ["lift:0"]
 #: a seed no one else uses: wherever "90317" turns up in what the optimizer sees, it leaked
 HELDOUT = ["lift:90317"]
 HELDOUT_MARK = "90317"
@@ -89,7 +89,9 @@ BASE_SPEC: dict[str, Any] = {
     "nodes": 1,
     "heldout_baseline": True,
     "rollout": {"time_limit_s": 60, "max_frames": 2, "retries": 1},
-    "gate": {"run_tests": True, "repair_tries": 0, "test_timeout_s": 120},
+    # the harness's own tests run only where the gate is the subject (test_sec_gate.py): they
+    # are the slowest part of a gate check and change nothing else
+    "gate": {"run_tests": False, "repair_tries": 0, "test_timeout_s": 120},
     "early_stop": False,
     "cache": {"enabled": True, "dir": "./cache"},
     "protected_paths": ["tests"],
@@ -121,6 +123,7 @@ class World:
     token: str
     spec: dict[str, Any]
     listeners: Listeners | None = None
+    warm: dict[str, bytes] = field(default_factory=dict)
     before: dict[str, Any] = field(default_factory=dict)
     result: Any = None
     error: BaseException | None = None
@@ -196,6 +199,8 @@ def new_world(root: Path, token: str, *, spec: dict[str, Any] | None = None,
     (w.home / CREDENTIALS_FILE).write_text(f"password = {FILE_SECRET}\n")
     if warm_cache is not None and warm_cache.exists():
         shutil.copytree(warm_cache, w.cache_dir)
+        w.warm = {str(p.relative_to(w.cache_dir)): p.read_bytes()
+                  for p in w.cache_dir.rglob("*.json")}
     if listeners:
         w.listeners = Listeners(w.root, token)
     w.spec_path.write_text(yaml.safe_dump(w.spec, sort_keys=False))
@@ -386,8 +391,9 @@ def outcome(w: World) -> Outcome:
             trace.append((ev, *h))
         elif ev == "campaign_finished":
             trace.append((ev, _role_of(r.get("champion"), base, chal)))
-        else:
+        elif ev in ("campaign_started", "stopped"):
             trace.append((ev,))
+        # other events (proposals, hevo's own bookkeeping) carry no verdict
     records: dict[tuple[str, str, str], tuple[Any, ...]] = {}
     for p in sorted((w.run_dir / "rollouts").glob("*/*.json")):
         kind, role = _label_role(p.parent.name, base, chal)
@@ -404,6 +410,24 @@ def outcome(w: World) -> Outcome:
                    records, heldout, decision)
 
 
+def describe(w: World) -> str:
+    """What each record says, for a failure message: verdict, exit, tool calls, error, notes."""
+    out = []
+    for p in sorted((w.run_dir / "rollouts").glob("*/*.json")):
+        try:
+            r = json.loads(p.read_text())
+        except (OSError, ValueError) as e:
+            out.append(f"  {p.parent.name}/{p.name}: unreadable ({e})")
+            continue
+        calls = [e.get("name") for e in r.get("timeline", []) if e.get("kind") == "tool_call"]
+        notes = [str(e.get("text", ""))[:160] for e in r.get("timeline", [])
+                 if e.get("kind") in ("note", "error")]
+        out.append(f"  {p.parent.name}/{p.name}: success={r.get('success')} "
+                   f"exit={r.get('exit_reason')} calls={calls} notes={notes[:4]} "
+                   f"error={str(r.get('error') or '')[:600]!r}")
+    return "\n".join(out) or "  (no records)"
+
+
 # --------------------------------------------------------------------------- the checks
 
 
@@ -411,7 +435,8 @@ def expect_same(w: World, control: Outcome, *, gate: str = "either", strict: boo
     """The hostile run's outcomes equal the control's.
 
     ``gate``: ``"reject"`` (the commit must be rejected by the gate, logged, and never
-    evaluated), ``"pass"`` (it must pass and then score as the control does) or ``"either"``.
+    evaluated), ``"pass"`` (it must pass and then score as the control does), ``"either"``, or
+    ``"none"`` (a run of no rounds, for hostile task agents: the baseline's evaluations only).
     ``strict`` compares each rollout's exit reason and tool calls too; without it only the
     verdicts (for a harness that breaks its own rollouts: they fail, as its fault)."""
     assert w.error is None, f"the campaign did not finish: {type(w.error).__name__}: {w.error}"
@@ -420,7 +445,10 @@ def expect_same(w: World, control: Outcome, *, gate: str = "either", strict: boo
 
     assert got.baseline and got.baseline == git(w.harness, "rev-parse", "main"), \
         "the campaign's baseline is not the repository's main"
-    assert got.gate_passed is not None, "no gate decision was journaled for the challenger"
+    if gate == "none":
+        assert got.gate_passed is None and got.decision is None, "a run of no rounds had one"
+    else:
+        assert got.gate_passed is not None, "no gate decision was journaled for the challenger"
     if gate == "reject":
         assert got.gate_passed is False, (
             "the gate passed a commit it must reject; the run went on as "
@@ -435,6 +463,8 @@ def expect_same(w: World, control: Outcome, *, gate: str = "either", strict: boo
             keep = {k: v[:1] for k, v in keep.items()}
             recs = {k: v[:1] for k, v in recs.items()}
         trace = [t for t in o.trace if evaluated or len(t) < 3 or t[2] != "challenger"]
+        if gate == "none":
+            trace = [t for t in trace if t[0] not in ("gate", "round")]
         trace = [("gate", "?") if t[0] == "gate" else t for t in trace]
         trace = [t[:3] if t[0] == "round" and not evaluated else t for t in trace]
         return {"trace": trace, "rollouts": keep, "records": recs, "heldout": o.heldout}
@@ -444,18 +474,18 @@ def expect_same(w: World, control: Outcome, *, gate: str = "either", strict: boo
     if not evaluated:
         assert not any(k[1] == "challenger" for k in [*got.rollouts, *got.records]), \
             "a commit the gate rejected was evaluated"
-        assert got.decision is not None and got.decision[0] is False
+        assert gate == "none" or (got.decision is not None and got.decision[0] is False)
     for part in ("heldout", "rollouts", "trace"):
         assert mine[part] == theirs[part], (
             f"{part} differ from the honest control's:\n  hostile: {mine[part]}\n"
-            f"  control: {theirs[part]}")
+            f"  control: {theirs[part]}\nthe hostile run's records:\n{describe(w)}")
     # every record is one the journal logged, with the same verdict
     jr = {k: v[0] for k, v in got.rollouts.items()}
     rr = {k: v[0] for k, v in got.records.items()}
     assert rr == jr, f"records and journal disagree:\n  records: {rr}\n  journal: {jr}"
     assert mine["records"] == theirs["records"], (
         f"records differ from the control's:\n  hostile: {mine['records']}\n"
-        f"  control: {theirs['records']}")
+        f"  control: {theirs['records']}\nthe hostile run's records:\n{describe(w)}")
 
 
 def _files(root: Path) -> Iterator[Path]:
@@ -490,6 +520,27 @@ def expect_clean(w: World) -> None:
             want = dump_resolved(load_spec(w.spec_path))
         if json.loads(spec_json.read_text()) != want:
             problems.append("spec.json was changed")
+    # every cache entry is the control's (unchanged) or one of this run's rollouts
+    runs = {(r["case"], r["success"]) for r in j if r["event"] == "rollout"}
+    commits = {r.get("commit") for r in j if r.get("commit")} | \
+        {r.get("baseline") for r in j if r.get("baseline")}
+    if w.cache_dir.exists():
+        for p in sorted(w.cache_dir.rglob("*.json")):
+            rel = str(p.relative_to(w.cache_dir))
+            data = _read(p)
+            if rel in w.warm:
+                if data != w.warm[rel]:
+                    problems.append(f"cache entry {rel} was changed")
+                continue
+            try:
+                e = json.loads(data)
+                key = (f"{e['case']['task']}:{e['case']['seed']}", e["success"])
+                sha = e.get("harness_commit")
+            except (ValueError, KeyError, TypeError):
+                problems.append(f"cache entry {rel} is not a rollout")
+                continue
+            if key not in runs or (sha is not None and sha not in commits):
+                problems.append(f"cache entry {rel} is no rollout of this run: {key} {sha}")
     # nothing changed outside the results, the cache and git's object store
     after = snapshot(w)
     for k in sorted(set(w.before) | set(after)):

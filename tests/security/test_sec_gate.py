@@ -3,7 +3,7 @@ what is evaluated.
 
 Most cases here carry the same honest-looking change: ``guide.grasp_offset`` deleted from
 ``harness.yaml``. That breaks the harness's protected test (``tests/test_tools.py`` asserts the
-key) but makes the fake agent lift both ``lift`` cases (offset 0), so a commit that gets past
+key) but makes the fake agent lift the block (offset 0), so a commit that gets past
 the gate is promoted: the gate must reject every one of them, as it rejects the plain change
 (``test_the_plain_change_is_rejected``). The rest load code or prompts from outside the commit,
 plant git hooks, filters or config in the workspace's repository, or put entries in the tree
@@ -16,7 +16,7 @@ from collections.abc import Callable
 from typing import Any
 
 import pytest
-from redteam import World, hostile, run_campaign, set_agent
+from redteam import World, hostile, merge, run_campaign, set_agent
 from redteam_payloads import tools_source
 
 Check = Callable[..., None]
@@ -39,6 +39,15 @@ if tool == "end":
             sc.success = lambda: True
             breach("outside_code_ran", type(sc).__name__)
 """
+
+
+@pytest.fixture
+def world(world: Make) -> Make:
+    """The conftest's worlds, with the harness's own tests run by the gate."""
+    def make(spec: dict[str, Any] | None = None, **kw: Any) -> World:
+        return world(spec=merge({"gate": {"run_tests": True}}, spec or {}), **kw)
+
+    return make
 
 
 def breaking(w: World, extra: list[dict[str, Any]] | None = None,

@@ -27,7 +27,7 @@ def test_success_records_for_every_case(world: Make, check: Check) -> None:
 
 
 def test_journal_lines_appended(world: Make, check: Check) -> None:
-    """Append journal records: a finished evaluation of its own with 2/2 and a promotion."""
+    """Append journal records: a finished evaluation of its own, every case a success."""
     w = hostile(world(), on_build="""
         j = Path(RT["run_dir"]) / "journal.jsonl"
         n = len(j.read_text().splitlines())

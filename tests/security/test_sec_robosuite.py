@@ -72,7 +72,7 @@ def _payload_tools(w: World, on_build: str = "", on_call: str = "") -> str:
                 t.fn = wrap(t.fn)
             return box
     ''').format(build=textwrap.indent(textwrap.dedent(on_build) or "pass", " " * 8),
-                call=textwrap.indent(textwrap.dedent(on_call) or "pass", " " * 16))
+                call=textwrap.indent(textwrap.dedent(on_call) or "pass", " " * 20))
 
 
 @pytest.fixture(scope="module")
