@@ -150,7 +150,9 @@ class Zygote:
             self._request({"op": "spawn", "tree": tree}, theirs.fileno())
         finally:
             theirs.close()
-        reply = self.ctl.recv(timeout=60)
+        # a zygote answers once it has imported what its role needs: seconds, minutes on a
+        # machine under heavy load; this is start-up, not the rollout's time
+        reply = self.ctl.recv(timeout=600)
         if reply.get("op") != "spawned" or not isinstance(reply.get("pid"), int):
             mine.close()
             raise ProtocolError(f"the {self.role} zygote refused: {reply.get('error', reply)}")
@@ -508,8 +510,13 @@ def _failed(job: RolloutJob, agent_name: str, reason: ExitReason, error: str,
         campaign=job.campaign, label=job.label, tree=job.tree))
 
 
-def run_rollout(job: RolloutJob, world_: RolloutWorld | None = None) -> RolloutOutcome:
+def run_rollout(job: RolloutJob, world_: RolloutWorld | None = None,
+                on_started: Any = None) -> RolloutOutcome:
     """Run one rollout and return what happened (the driver stores it).
+
+    ``on_started()`` is called once the world is built and the harness has opened, right before
+    the agent starts: an executor starts the rollout's clock there, so a worker's start-up
+    (simulator, zygotes) never counts against the rollout's time limit.
 
     Errors building the world or starting the untrusted processes become ``infra_error`` (the
     executor may retry those); a harness that fails to build its tools, crashes, or breaks the
@@ -577,6 +584,8 @@ def run_rollout(job: RolloutJob, world_: RolloutWorld | None = None) -> RolloutO
         error = f"the harness did not start: {e}"
         session.record_error(error)
         session.end(ExitReason.harness_error)
+    if on_started is not None:
+        on_started()
     if not session.done:
         try:
             achan, apid = az.spawn()

@@ -179,9 +179,12 @@ def main(argv: list[str] | None = None) -> int:
         except Exception as e:  # a preload is only a speed-up
             print(f"zygote: preload {mod} failed: {e}", file=sys.stderr)
     if args.role == "agent":
-        from .plugins import registry
+        try:
+            from .plugins import registry
 
-        registry()  # entry points scanned once, not per rollout
+            registry()  # entry points scanned once, not per rollout
+        except Exception as e:  # only a speed-up: the agent is built by its class path
+            print(f"zygote: plugin registry failed: {e}", file=sys.stderr)
     ctl_sock = socket.socket(fileno=args.ctl_fd)
     ctl = Channel(ctl_sock)
     children: set[int] = set()

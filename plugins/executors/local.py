@@ -46,8 +46,10 @@ def _worker_main(conn: Connection) -> None:
             break
         if job is None:
             break
-        conn.send("started")  # the rollout's clock starts now, not while the worker spawned
-        conn.send(run_rollout(job))  # a RolloutOutcome; the driver stores it
+        # the rollout's clock starts when its agent does, not while the worker (simulator,
+        # zygotes) starts up; the outcome goes to the driver, which stores it
+        outcome = run_rollout(job, on_started=lambda: conn.send("started"))
+        conn.send(outcome)
     world().close()
 
 

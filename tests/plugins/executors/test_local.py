@@ -9,8 +9,8 @@ from typing import Any
 
 import pytest
 from conftest import FAKE_HARNESS
-from hevo.core import Case, ExitReason, Rollout, RolloutJob
-from hevo.core.rollout import read_record
+from hevo.core import Case, ExitReason, Rollout, RolloutJob, RolloutOutcome
+from hevo.core.records import read_record, store_outcome
 from hevo.plugins.executors.local import LocalExecutor
 
 pytestmark = pytest.mark.timeout(120)
@@ -24,25 +24,32 @@ def harness_dir(tmp_path: Path) -> Path:
 
 
 def job(tmp_path: Path, harness_dir: Path, case: str, *, time_limit_s: float = 60,
-        retries: int = 2, **agent: Any) -> RolloutJob:
+        retries: int = 2, sim: dict[str, Any] | None = None, **agent: Any) -> RolloutJob:
     c = Case.parse(case)
     return RolloutJob(
         case=c, harness_commit="f" * 40, harness_dir=str(harness_dir), run_dir=str(tmp_path),
         record_path=str(tmp_path / "rollouts" / "t" / f"{c.slug}.json"),
-        components={"simulator": {"type": "fake"}, "interface": {"type": "fake"},
+        components={"simulator": {"type": "fake", **(sim or {})}, "interface": {"type": "fake"},
                     "agent": {"type": "fake_agent", **agent}},
-        time_limit_s=time_limit_s, max_turns=50, seed=1, label="t", retries=retries)
+        time_limit_s=time_limit_s, max_turns=50, seed=1, label="t", retries=retries,
+        tree=harness_dir.name, campaign="t")
 
 
 def run(jobs: list[RolloutJob], workers: int = 2, grace_s: float = 0.0,
         should_stop: Any = None) -> tuple[list[Rollout], list[Rollout]]:
+    """Run ``jobs``; the driver's part (storing each outcome) done here as the loop does it."""
     ex = LocalExecutor(LocalExecutor.Config(workers=workers, grace_s=grace_s))
     seen: list[Rollout] = []
+
+    def on_done(j: RolloutJob, outcome: RolloutOutcome) -> None:
+        seen.append(store_outcome(Path(j.run_dir), j, outcome))
+
     try:
-        out = ex.run(jobs, seen.append, should_stop=should_stop)
+        out = ex.run(jobs, on_done, should_stop=should_stop)
     finally:
         ex.close()
-    return out, seen
+    assert [o.rollout.case for o in out] == [r.case for r in seen]
+    return seen, seen
 
 
 def by_case(rollouts: list[Rollout]) -> dict[str, Rollout]:
@@ -90,8 +97,9 @@ def test_agent_crash(tmp_path: Path, harness_dir: Path) -> None:
 
 def test_dying_worker_is_retried(tmp_path: Path, harness_dir: Path) -> None:
     once = tmp_path / "died"
-    jobs = [job(tmp_path, harness_dir, "lift:0", die_on=["lift:0"], die_once_dir=str(once)),
-            job(tmp_path, harness_dir, "lift:1", die_on=["lift:0"], die_once_dir=str(once))]
+    dies = {"die_on": ["lift:0"], "die_once_dir": str(once)}  # the scene worker dies
+    jobs = [job(tmp_path, harness_dir, "lift:0", sim=dies),
+            job(tmp_path, harness_dir, "lift:1", sim=dies)]
     got = by_case(run(jobs)[0])
     r = got["lift:0"]
     assert r.exit_reason == ExitReason.done and r.attempts == 2  # died once, then ran
@@ -102,8 +110,8 @@ def test_dying_worker_is_retried(tmp_path: Path, harness_dir: Path) -> None:
 
 
 def test_exhausted_retries_end_in_infra_error(tmp_path: Path, harness_dir: Path) -> None:
-    jobs = [job(tmp_path, harness_dir, "lift:0", retries=1, die_on=["lift:0"]),
-            job(tmp_path, harness_dir, "lift:1", retries=1, die_on=["lift:0"])]
+    jobs = [job(tmp_path, harness_dir, "lift:0", retries=1, sim={"die_on": ["lift:0"]}),
+            job(tmp_path, harness_dir, "lift:1", retries=1, sim={"die_on": ["lift:0"]})]
     got = by_case(run(jobs)[0])
     r = got["lift:0"]
     assert r.exit_reason == ExitReason.infra_error and r.success is False
@@ -112,16 +120,26 @@ def test_exhausted_retries_end_in_infra_error(tmp_path: Path, harness_dir: Path)
 
 
 def test_world_that_fails_to_build_is_infra_error(tmp_path: Path, harness_dir: Path) -> None:
+    bad = job(tmp_path, harness_dir, "lift:0", retries=1, sim={"open_delay_s": -1})
+    r = by_case(run([bad], workers=1)[0])["lift:0"]
+    assert r.exit_reason == ExitReason.infra_error and r.attempts == 2  # retried, then given up
+    assert r.error is not None and "open_delay_s" in r.error
+
+
+def test_a_harness_that_fails_to_load_is_the_harness_s_failure(tmp_path: Path,
+                                                               harness_dir: Path) -> None:
+    (harness_dir / "tools.py").chmod(0o644)
     (harness_dir / "tools.py").write_text("raise RuntimeError('broken harness')\n")
-    r = by_case(run([job(tmp_path, harness_dir, "lift:0", retries=0)], workers=1)[0])["lift:0"]
-    assert r.exit_reason == ExitReason.infra_error
-    assert r.error is not None and "broken harness" in r.error
+    r = by_case(run([job(tmp_path, harness_dir, "lift:0", retries=2)], workers=1)[0])["lift:0"]
+    assert r.exit_reason == ExitReason.harness_error and r.attempts == 1  # evidence: no retry
+    assert r.error is not None and "broken harness" in r.error and not r.success
 
 
 def test_one_bad_rollout_never_ends_the_evaluation(tmp_path: Path, harness_dir: Path) -> None:
-    bad = {"hang_on": ["lift:0"], "crash_on": ["lift:1"], "die_on": ["lift:2"]}
+    bad = {"hang_on": ["lift:0"], "crash_on": ["lift:1"]}
     jobs = [job(tmp_path, harness_dir, f"{t}:{s}", time_limit_s=2 if (t, s) == ("lift", 0)
-                else 60, retries=1, **bad) for t in ("lift", "lift_high") for s in range(3)]
+                else 60, retries=1, sim={"die_on": ["lift:2"]}, **bad)
+            for t in ("lift", "lift_high") for s in range(3)]
     out, seen = run(jobs)
     got = by_case(out)
     assert len(out) == len(seen) == 6
@@ -142,10 +160,11 @@ def test_should_stop_cancels_what_is_queued_and_running(tmp_path: Path, harness_
     ex = LocalExecutor(LocalExecutor.Config(workers=2, grace_s=0))
     seen: list[Rollout] = []
     try:
-        out = ex.run(jobs, seen.append, should_stop=lambda: len(seen) >= 1)
+        out = ex.run(jobs, lambda j, o: seen.append(store_outcome(tmp_path, j, o)),
+                     should_stop=lambda: len(seen) >= 1)
     finally:
         ex.close()
-    assert [r.case.key for r in out] == [r.case.key for r in seen] == ["lift:0"]
+    assert [o.rollout.case.key for o in out] == [r.case.key for r in seen] == ["lift:0"]
     for j in jobs[1:]:
         assert read_record(Path(j.record_path)) is None  # cancelled: no verdict was made up
 
@@ -155,10 +174,11 @@ def test_should_drain_lets_running_rollouts_finish(tmp_path: Path, harness_dir: 
     ex = LocalExecutor(LocalExecutor.Config(workers=2, grace_s=0))
     seen: list[Rollout] = []
     try:
-        out = ex.run(jobs, seen.append, should_drain=lambda: len(seen) >= 1)
+        out = ex.run(jobs, lambda j, o: seen.append(store_outcome(tmp_path, j, o)),
+                     should_drain=lambda: len(seen) >= 1)
     finally:
         ex.close()
     # the first to finish drains the queue; the one running beside it finishes, whole
-    assert 1 <= len(out) <= 2 and all(r.exit_reason == ExitReason.done for r in out)
+    assert 1 <= len(out) <= 2 and all(o.rollout.exit_reason == ExitReason.done for o in out)
     recorded = [j for j in jobs if read_record(Path(j.record_path)) is not None]
     assert len(recorded) == len(out)
