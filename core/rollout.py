@@ -193,17 +193,51 @@ def _harness_zygote(w: RolloutWorld, job: RolloutJob) -> Zygote:
     return w.zygote("harness", key, start)
 
 
+MODULES_INSIDE = "/hevo-modules"
+
+
+def _module_binds(cls: type, off: bool) -> tuple[tuple[tuple[str, str], ...], str | None]:
+    """What the agent's process needs to import ``cls`` when its module lives outside the
+    interpreter's own folders (a local plugin, a Ray ``py_modules`` copy): only that module or
+    its top package, read-only, on the PYTHONPATH; never the folder around it (which could be
+    a project holding results)."""
+    from . import sandbox
+
+    mod = sys.modules.get(cls.__module__)
+    file = getattr(mod, "__file__", None)
+    if not file:
+        return (), None
+    path = Path(file).resolve()
+    if any(path.is_relative_to(h) for h, _ in sandbox.python_binds()):
+        return (), None
+    parts = cls.__module__.split(".")
+    if len(parts) == 1 and path.name != "__init__.py":
+        src, name = path, path.name
+    else:
+        # the top package's folder: a.b.c in /x/a/b/c.py, or a.b in /x/a/b/__init__.py -> /x/a
+        src = path.parents[len(parts) - (1 if path.name == "__init__.py" else 2)]
+        name = parts[0]
+    if off:
+        return ((str(src), str(src)),), str(src.parent)
+    return ((str(src), f"{MODULES_INSIDE}/{name}"),), MODULES_INSIDE
+
+
 def _agent_zygote(w: RolloutWorld, job: RolloutJob, agent: TaskAgent) -> Zygote:
     from . import sandbox
 
-    env = sandbox.base_env(dict(agent.sandbox_env()))
+    off = job.sandbox.get("mode") == "off"
+    mod_binds, pythonpath = _module_binds(type(agent), off)
+    extra = dict(agent.sandbox_env())
+    if pythonpath:
+        extra["PYTHONPATH"] = pythonpath
+    env = sandbox.base_env(extra)
     paths = list(agent.sandbox_paths())
     network = agent.network
     key = hashlib.sha256(json.dumps([job.sandbox, sorted(env), paths, network],
                                     sort_keys=True, default=str).encode()).hexdigest()
 
     def start() -> Zygote:
-        ro = tuple((p, p) for p, writable in paths if not writable)
+        ro = (*mod_binds, *((p, p) for p, writable in paths if not writable))
         rw = tuple((p, p) for p, writable in paths if writable)
         policy = sandbox.policy_from_spec(job.sandbox, ro_binds=ro, rw_binds=rw,
                                           network=network, env=env, nested=True, wall_s=None)

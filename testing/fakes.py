@@ -55,6 +55,15 @@ def png_bytes(rgb: np.ndarray) -> bytes:
             + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b""))
 
 
+def _append_line(path: str, record: dict[str, object]) -> None:
+    line = json.dumps(record) + "\n"
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o666)
+    try:
+        os.write(fd, line.encode())  # one write on O_APPEND: lines never interleave
+    finally:
+        os.close(fd)
+
+
 class FakeScene(Scene):
     def __init__(self, case: Case, tasks: dict[str, float]) -> None:
         rng = np.random.default_rng(case.seed)
@@ -128,6 +137,8 @@ class FakeSimulator(Simulator):
                                   "the scene worker (an infrastructure failure).")
         die_once_dir: str | None = Field(None, description="Die only on the first attempt "
                                          "(marker files here).")
+        trace_file: str | None = Field(None, description="Append one JSON line per case opened "
+                                       "({case, pid}: the scene worker's pid) to this file.")
 
     config: Config
 
@@ -136,6 +147,8 @@ class FakeSimulator(Simulator):
         return list(cls.TASKS)
 
     def open(self, case: Case) -> Scene:
+        if self.config.trace_file:
+            _append_line(self.config.trace_file, {"case": case.key, "pid": os.getpid()})
         if self.config.open_delay_s:
             time.sleep(self.config.open_delay_s)
         if case.key in self.config.die_on:
@@ -278,12 +291,7 @@ class FakeAgent(TaskAgent):
         rng = np.random.default_rng(session.seed)
         me = session.case.key if session.case else ""
         if c.trace_file:
-            line = json.dumps({"case": me, "seed": session.seed, "pid": os.getpid()}) + "\n"
-            fd = os.open(c.trace_file, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
-            try:
-                os.write(fd, line.encode())  # one write on O_APPEND: lines never interleave
-            finally:
-                os.close(fd)
+            _append_line(c.trace_file, {"case": me, "seed": session.seed, "pid": os.getpid()})
         if me in c.crash_on:
             raise RuntimeError(f"fake agent crash on {me}")
         if me in c.die_on:

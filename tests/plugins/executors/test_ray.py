@@ -26,11 +26,11 @@ import pytest
 
 ray = pytest.importorskip("ray")
 
-from hevo.core import Case, Executor, PluginError, Rollout, RolloutJob, hookimpl  # noqa: E402
+from hevo.core import Case, Executor, PluginError, Rollout, RolloutJob, RolloutOutcome, hookimpl  # noqa: E402
 from hevo.core.campaign import Campaign, NullReporter  # noqa: E402
 from hevo.core.harness import init_harness  # noqa: E402
 from hevo.core.plugins import Registry  # noqa: E402
-from hevo.core.rollout import read_record  # noqa: E402
+from hevo.core.records import read_record, store_outcome  # noqa: E402
 from hevo.core.spec import load_spec  # noqa: E402
 from hevo.plugins.executors.ray import RayExecutor, pack_tree, unpack_tree  # noqa: E402
 from hevo.testing import check_plugin  # noqa: E402
@@ -103,13 +103,25 @@ def _gone(pid: int, within_s: float = 10.0) -> bool:
 
 def _jobs(tmp: Path, agent: dict[str, Any], n: int, time_limit_s: float = 60,
           task: str = "lift") -> list[RolloutJob]:
+    """Jobs on the fakes; ``trace_file`` goes to the simulator, which runs in the scene worker
+    (the process these tests kill and look for)."""
     run = tmp / "run"
-    comps = {**COMPONENTS, "agent": {"type": "fake_agent", **agent}}
+    agent = dict(agent)
+    sim = {"type": "fake", **({"trace_file": agent.pop("trace_file")}
+                              if "trace_file" in agent else {})}
+    comps = {**COMPONENTS, "simulator": sim, "agent": {"type": "fake_agent", **agent}}
     return [RolloutJob(case=Case(task=task, seed=i), harness_commit="c0ffee",
                        harness_dir=str(FAKE_HARNESS), run_dir=str(run),
-                       record_path=str(run / "rollouts" / "L" / f"{task}-{i}.json"),
+                       record_path=str(run / "rollouts" / "L" / f"{task}__{i}.json"),
                        components=comps, time_limit_s=time_limit_s, max_turns=20, seed=i,
-                       label="L", retries=1) for i in range(n)]
+                       label="L", retries=1, tree="fake", campaign="t") for i in range(n)]
+
+
+def _storing(got: list[Rollout]) -> Callable[[RolloutJob, RolloutOutcome], None]:
+    """The driver's part of on_done: store the outcome, keep the record."""
+    def on_done(job: RolloutJob, outcome: RolloutOutcome) -> None:
+        got.append(store_outcome(Path(job.run_dir), job, outcome))
+    return on_done
 
 
 @pytest.fixture(scope="module")
@@ -193,7 +205,8 @@ def test_a_worker_killed_mid_rollout_is_retried_and_recorded_once(
         local_ray: None, tmp_path: Path, fake_campaign: Callable[..., Any]) -> None:
     trace = tmp_path / "trace.jsonl"
     fc = fake_campaign(
-        agent={"type": "fake_agent", "noise": 0.0, "delay_s": 0.4, "trace_file": str(trace)},
+        agent={"type": "fake_agent", "noise": 0.0, "delay_s": 0.4},
+        simulator={"type": "fake", "trace_file": str(trace)},
         executor={"type": "ray"}, rounds=0, heldout=None)
     killed: dict[str, Any] = {}
 
@@ -249,7 +262,8 @@ def test_a_campaign_interrupted_on_the_driver_resumes(
         local_ray: None, tmp_path: Path, fake_campaign: Callable[..., Any]) -> None:
     trace = tmp_path / "trace.jsonl"
     fc = fake_campaign(
-        agent={"type": "fake_agent", "noise": 0.0, "delay_s": 0.2, "trace_file": str(trace)},
+        agent={"type": "fake_agent", "noise": 0.0, "delay_s": 0.2},
+        simulator={"type": "fake", "trace_file": str(trace)},
         executor={"type": "ray"}, rounds=0, heldout=None)
     reg = _registry()
     with pytest.raises(KeyboardInterrupt):
@@ -275,10 +289,10 @@ def test_time_limit_cancels_the_task_and_kills_the_worker(local_ray: None,
                  time_limit_s=1.5)
     ex = RayExecutor(RayExecutor.Config(grace_s=0.5))
     got: list[Rollout] = []
-    out = ex.run(jobs, got.append)
-    assert sorted(r.case.key for r in out) == ["lift:0", "lift:1"] == sorted(
+    out = ex.run(jobs, _storing(got))
+    assert sorted(o.rollout.case.key for o in out) == ["lift:0", "lift:1"] == sorted(
         r.case.key for r in got)
-    hung = next(r for r in out if r.case.key == "lift:0")
+    hung = next(r for r in got if r.case.key == "lift:0")
     assert hung.exit_reason.value == "time_limit" and "killed" in (hung.error or "")
     assert 1.5 <= hung.wall_s < 15
     rec = read_record(Path(jobs[0].record_path))
@@ -296,7 +310,7 @@ def test_should_stop_cancels_the_rollouts_in_flight(local_ray: None, tmp_path: P
                             "trace_file": str(trace)}, 4)
     ex = RayExecutor()
     t0 = time.monotonic()
-    out = ex.run(jobs, lambda r: None, should_stop=lambda: len(_trace(trace)) >= 2)
+    out = ex.run(jobs, lambda j, o: None, should_stop=lambda: len(_trace(trace)) >= 2)
     assert out == [] and time.monotonic() - t0 < 30
     pids = [x["pid"] for x in _trace(trace)]
     assert len(pids) == 2  # the queued two never started
@@ -309,9 +323,10 @@ def test_should_drain_starts_nothing_new(local_ray: None, tmp_path: Path) -> Non
     jobs = _jobs(tmp_path, {"delay_s": 0.2}, 5)
     ex = RayExecutor(RayExecutor.Config(max_concurrent=2))
     got: list[Rollout] = []
-    out = ex.run(jobs, got.append, should_drain=lambda: len(got) >= 1)
-    assert 2 <= len(out) <= 3 and out == got  # the ones in flight finish; nothing else starts
-    assert all(r.exit_reason.value == "done" for r in out)
+    out = ex.run(jobs, _storing(got), should_drain=lambda: len(got) >= 1)
+    # the ones in flight finish; nothing else starts
+    assert 2 <= len(out) <= 3 and [o.rollout.case for o in out] == [r.case for r in got]
+    assert all(r.exit_reason.value == "done" for r in got)
 
 
 @pytest.mark.slow
@@ -329,7 +344,7 @@ def test_local_paths_in_runtime_env_need_the_executor_to_connect(local_ray: None
                                                                  tmp_path: Path) -> None:
     ex = RayExecutor(RayExecutor.Config(runtime_env={"py_modules": [str(tmp_path)]}))
     with pytest.raises(PluginError, match="cannot give the runtime_env to the job"):
-        ex.run(_jobs(tmp_path, {}, 1), lambda r: None)
+        ex.run(_jobs(tmp_path, {}, 1), lambda j, o: None)
 
 
 @pytest.mark.slow
@@ -344,13 +359,14 @@ from pathlib import Path
 from hevo.core import Case, RolloutJob
 from hevo.plugins.executors.ray import RayExecutor
 run, harness, trace = map(Path, sys.argv[1:4])
-agent = {"type": "fake_agent", "hang_on": ["lift:0", "lift:1"], "trace_file": str(trace)}
+agent = {"type": "fake_agent", "hang_on": ["lift:0", "lift:1"]}
 jobs = [RolloutJob(case=Case(task="lift", seed=i), harness_commit="c0ffee",
                    harness_dir=str(harness), run_dir=str(run),
-                   record_path=str(run / f"lift-{i}.json"), time_limit_s=600, max_turns=20,
-                   components={"simulator": {"type": "fake"}, "interface": {"type": "fake"},
-                               "agent": agent}, seed=i) for i in range(2)]
-RayExecutor().run(jobs, print)
+                   record_path=str(run / f"lift__{i}.json"), time_limit_s=600, max_turns=20,
+                   components={"simulator": {"type": "fake", "trace_file": str(trace)},
+                               "interface": {"type": "fake"}, "agent": agent}, seed=i,
+                   tree="fake", campaign="t") for i in range(2)]
+RayExecutor().run(jobs, lambda j, o: print(o.rollout.case))
 """
 
 
@@ -470,7 +486,8 @@ def test_an_existing_cluster_by_address_with_custom_resources(ray_head: str,
             if time.monotonic() > end:
                 raise
             time.sleep(1)
-    out = ex.run(_jobs(tmp_path, {"trace_file": str(trace)}, 3), lambda r: None)
+    out = [o.rollout for o in ex.run(_jobs(tmp_path, {"trace_file": str(trace)}, 3),
+                                     lambda j, o: None)]
     ex.close()
     assert sorted(r.case.key for r in out) == ["lift:0", "lift:1", "lift:2"]
     assert all(r.exit_reason.value == "done" for r in out)
