@@ -23,9 +23,20 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar, Literal
 
-from pydantic import BaseModel, ConfigDict
+from pydantic import ConfigDict
 
-from .models import Case, Decision, Evaluation, Proposal, RejectedEntry, Rollout
+from .errors import HevoError
+from .models import (
+    Case,
+    Decision,
+    Evaluation,
+    Proposal,
+    RejectedEntry,
+    Rollout,
+    Round,
+    StrictConfig,
+)
+from .stats import PairedCounts
 
 if TYPE_CHECKING:
     import numpy as np
@@ -33,10 +44,11 @@ if TYPE_CHECKING:
     from .session import AgentSession
 
 
-class PluginConfig(BaseModel):
-    """Base of every plugin's ``Config``: strict, so a typo in a spec is an error."""
+class PluginConfig(StrictConfig):
+    """Base of every plugin's ``Config``: strict, so a typo or a value of the wrong type in a
+    spec is an error (a YAML list may stand for a tuple, a string for a path)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
 
 class Plugin(abc.ABC):  # noqa: B024 - each kind's base declares the abstract methods
@@ -373,19 +385,231 @@ class Optimizer(Plugin):
         """
 
 
+class Undecidable(HevoError, ValueError):
+    """A selector was asked to decide on evaluations that cannot be decided: a rollout ended in
+    an infrastructure error, or cases that have not run could still change the verdict."""
+
+
+@dataclass(frozen=True)
+class SelectorContext:
+    """What the loop tells a selector about the campaign around one decision.
+
+    Built by :func:`hevo.core.selection.selector_context` and passed to every
+    :class:`Selector` method that takes ``context``. Selectors never see held-out cases.
+    """
+
+    #: this round's index, 1 = the first challenger
+    round: int
+    #: rounds T of the campaign
+    rounds: int
+    #: earlier rounds, oldest first, with their decisions and counts
+    history: tuple[Round, ...] = ()
+    #: cases in the training sample D that every decision starts from
+    base_cases: int = 0
+    #: cases of the training tasks (new seeds, drawn by the loop) that the spec lets one
+    #: decision add beyond D, for both harnesses; 0: none
+    extra_cases_max: int = 0
+    #: of those, added so far in this decision
+    extra_cases_used: int = 0
+    #: the campaign's seed (for a selector that draws anything at random)
+    seed: int = 0
+
+    @property
+    def rounds_left(self) -> int:
+        """Rounds after this one."""
+        return max(0, self.rounds - self.round)
+
+    @property
+    def extra_cases_left(self) -> int:
+        return max(0, self.extra_cases_max - self.extra_cases_used)
+
+    @property
+    def max_cases(self) -> int:
+        """The most paired cases this decision can have: D plus the extra-case bound."""
+        return self.base_cases + self.extra_cases_max
+
+    def request_cases(self, k: int, reason: str,
+                      statistic: dict[str, float] | None = None) -> Decision:
+        """Return this from :meth:`Selector.decide` to ask for ``k`` more paired cases before the
+        verdict: the loop draws ``k`` new seeds of the training tasks, runs them under both
+        harnesses, and calls :meth:`Selector.decide` again with the longer evaluations.
+
+        Raises:
+            ValueError: ``k`` is not in ``1..extra_cases_left`` (check it before asking).
+        """
+        if not 1 <= k <= self.extra_cases_left:
+            raise ValueError(f"request_cases({k}): the spec allows {self.extra_cases_left} more "
+                             "case(s) in this decision; decide on what ran instead")
+        return Decision(promote=False, reason=reason, statistic=dict(statistic or {}), request=k)
+
+
+@dataclass(frozen=True)
+class Pairing:
+    """Two evaluations compared case by case, from :func:`pair_evaluations`."""
+
+    #: the planned cases (the challenger's plan, in run order)
+    cases: tuple[Case, ...]
+    #: case key -> success, the champion's outcomes on the planned cases
+    champion: dict[str, bool]
+    #: case key -> success, the challenger's outcomes on the cases it ran
+    challenger: dict[str, bool]
+    #: planned cases the challenger has no outcome for (not run)
+    unrun: tuple[Case, ...]
+
+    @property
+    def counts(self) -> PairedCounts:
+        """Both / wins / losses / neither over the cases both harnesses ran."""
+        both = wins = losses = neither = 0
+        for key, ok in self.challenger.items():
+            c = self.champion[key]
+            both += ok and c
+            wins += ok and not c
+            losses += c and not ok
+            neither += not ok and not c
+        return PairedCounts(both, wins, losses, neither)
+
+    @property
+    def could_win(self) -> int:
+        """Unrun cases the champion failed: each could still become a challenger-only success."""
+        return sum(not self.champion[c.key] for c in self.unrun if c.key in self.champion)
+
+    @property
+    def could_lose(self) -> int:
+        """Unrun cases the champion solved: each could still become a champion-only success."""
+        return sum(self.champion[c.key] for c in self.unrun if c.key in self.champion)
+
+    def champion_unrun(self) -> tuple[Case, ...]:
+        return tuple(c for c in self.cases if c.key not in self.champion)
+
+    def looks(self, points: Sequence[int]) -> list[tuple[int, int, int]]:
+        """Cumulative ``(cases, discordant, wins)`` after the first ``k`` planned cases, for each
+        ``k`` in ``points`` (increasing) such that both harnesses ran all of them: the looks of
+        a sequential test, in plan order."""
+        want = sorted(set(points))
+        out: list[tuple[int, int, int]] = []
+        d = w = 0
+        for i, c in enumerate(self.cases, 1):
+            if not want or c.key not in self.challenger or c.key not in self.champion:
+                break
+            ok, champ = self.challenger[c.key], self.champion[c.key]
+            d += ok != champ
+            w += ok and not champ
+            if i == want[0]:
+                out.append((i, d, w))
+                want.pop(0)
+        return out
+
+
+def pair_evaluations(champion: Evaluation, challenger: Evaluation) -> Pairing:
+    """Check that ``challenger`` can be compared with ``champion`` case by case and pair them.
+
+    The challenger's planned cases must be the champion's (a selector compares the same cases);
+    every case the challenger ran must have a champion outcome.
+
+    Raises:
+        ValueError: the evaluations plan different cases, or a case the challenger ran has no
+            champion outcome.
+        Undecidable: a rollout of either ended in an infrastructure error.
+    """
+    plan = challenger.planned_cases
+    a, b = {c.key for c in champion.planned_cases}, {c.key for c in plan}
+    if a != b:
+        raise ValueError(f"champion and challenger were evaluated on different cases "
+                         f"({len(a ^ b)} differ): a selector compares the same cases")
+    for ev, who in ((champion, "champion"), (challenger, "challenger")):
+        bad = ev.infra_errors()
+        if bad:
+            raise Undecidable(f"the {who}'s evaluation has {len(bad)} rollout(s) that ended in "
+                              f"an infrastructure error ({bad[0].case.key}: {bad[0].error}); "
+                              "they are no evidence about the harness: fix the cause and resume")
+    champ, chall = champion.results(), challenger.results()
+    orphan = [k for k in chall if k not in champ]
+    if orphan:
+        raise ValueError(f"the challenger ran {len(orphan)} case(s) the champion has no outcome "
+                         f"for ({orphan[0]}): pair them on cases both ran")
+    return Pairing(cases=plan, champion=champ, challenger=chall,
+                   unrun=tuple(c for c in plan if c.key not in chall))
+
+
+def interleave_by_task(cases: Sequence[Case]) -> list[Case]:
+    """``cases`` reordered so that every stretch of them holds the tasks in the proportions of
+    the whole (``lift:0 lift:1 stack:0 stack:1`` -> ``lift:0 stack:0 lift:1 stack:1``), each
+    task's cases keeping their order. Depends on no outcome: a sequential test's blocks, and the
+    loop's extra cases, follow it."""
+    by: dict[str, list[Case]] = {}
+    for c in cases:
+        by.setdefault(c.task, []).append(c)
+    tasks = list(by)
+    # case j of a task with m cases sits (j + 1/2) / m of the way along; ties go by task order
+    keyed = sorted(((j + 0.5) / len(by[t]), i, j) for i, t in enumerate(tasks)
+                   for j in range(len(by[t])))
+    return [by[tasks[i]][j] for _, i, j in keyed]
+
+
 class Selector(Plugin):
-    """Decides whether a challenger replaces the champion."""
+    """Decides whether a challenger replaces the champion.
+
+    The loop (see :mod:`hevo.core.selection`) runs the challenger's planned cases in the order
+    :meth:`order` gives, in blocks; after each block it asks :meth:`settled` (when the spec's
+    ``early_stop`` is on) and, once the verdict is settled or every planned case ran, calls
+    :meth:`decide` on what ran. Selectors written for the first contract (``decide(champion,
+    challenger)`` and ``settled(champion, partial, remaining)``) still work: the loop calls them
+    the old way, on complete evaluations only, without early stopping.
+    """
 
     kind = "selector"
 
     @abc.abstractmethod
-    def decide(self, champion: Evaluation, challenger: Evaluation) -> Decision:
-        """Called by the loop after both evaluations are complete on the same cases."""
+    def decide(self, champion: Evaluation, challenger: Evaluation,
+               context: SelectorContext | None = None) -> Decision:
+        """The verdict on what ran.
 
-    def settled(self, champion: Evaluation, partial: Evaluation, remaining: int) -> bool:
-        """True when no outcome of the ``remaining`` cases can change :meth:`decide`'s verdict.
-        The loop may then stop the challenger's evaluation early. Default: never."""
+        Called by the loop, in the driver, when the challenger's evaluation has stopped: every
+        planned case ran, or :meth:`settled` returned True. Both evaluations plan the same
+        cases; the champion has an outcome for each case the challenger ran. Cases in
+        ``challenger.unrun()`` have no outcome: a verdict given with unrun cases must hold
+        whatever their outcomes would have been, and the reason should say so. Infrastructure
+        errors are never outcomes (:func:`pair_evaluations` refuses them). Deterministic: a
+        resumed campaign asks again and must get the same answer.
+
+        Args:
+            champion: the champion's evaluation, planned on the challenger's cases.
+            challenger: the challenger's evaluation (``planned`` in run order).
+            context: the campaign around this decision; ``None`` when called outside a loop.
+
+        Returns:
+            A :class:`Decision`; or ``context.request_cases(k, ...)`` to have ``k`` more paired
+            cases run first.
+
+        Raises:
+            ValueError: the evaluations are not of the same cases.
+            Undecidable: the verdict depends on cases that did not run, or on infra errors.
+        """
+
+    def settled(self, champion: Evaluation, partial: Evaluation,
+                context: SelectorContext | None = None) -> bool:
+        """True when no outcome of ``partial.unrun()`` can change :meth:`decide`'s verdict (and
+        no more cases would be requested), so the loop may stop running the challenger.
+
+        Called by the loop after each block of the challenger's rollouts, with ``partial``
+        planned on every case and holding those that ran. Default: never (always correct)."""
         return False
+
+    def order(self, champion: Evaluation, cases: Sequence[Case],
+              context: SelectorContext | None = None) -> list[Case]:
+        """The order in which the loop runs the challenger's ``cases`` (a permutation).
+
+        Default: the cases the champion failed first, so that a decision to keep the champion
+        settles soonest. That is right for a verdict that does not depend on the order; a
+        sequential test, whose looks see cases in plan order, must return an order that does not
+        depend on any outcome."""
+        ok = champion.results()
+        return sorted(cases, key=lambda c: ok.get(c.key, False))
+
+    def block(self, context: SelectorContext | None = None) -> int | None:
+        """Cases per look: the loop runs this many challenger cases between two calls of
+        :meth:`settled`. ``None`` (default): the loop's choice (the executor's width)."""
+        return None
 
 
 @dataclass(frozen=True)
@@ -473,6 +697,7 @@ __all__ = [
     "Image",
     "Interface",
     "Optimizer",
+    "Pairing",
     "Plugin",
     "PluginConfig",
     "Pose",
@@ -481,7 +706,11 @@ __all__ = [
     "RolloutOutcome",
     "Scene",
     "Selector",
+    "SelectorContext",
     "Simulator",
     "TaskAgent",
     "TaskInfo",
+    "Undecidable",
+    "interleave_by_task",
+    "pair_evaluations",
 ]

@@ -7,12 +7,48 @@ executor's job queue and the evidence manifest are all made of them.
 from __future__ import annotations
 
 import re
+from collections.abc import Sequence
 from enum import StrEnum
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 _TASK_RE = re.compile(r"^[A-Za-z0-9_.\-/]+$")
+
+
+def loosen(annotation: Any, value: Any) -> Any:
+    """The only conversions a strict config allows: a YAML list where a tuple is declared, and a
+    string where a path is. Everything else must already have its declared type (``true`` is no
+    number, ``'0.9'`` is no float): the spec's author sees an error naming the field instead of
+    a silent coercion."""
+    import types
+    import typing
+    from pathlib import Path
+
+    origin = typing.get_origin(annotation)
+    if origin in (typing.Union, types.UnionType):
+        for arg in typing.get_args(annotation):
+            out = loosen(arg, value)
+            if out is not value:
+                return out
+        return value
+    if origin is tuple and isinstance(value, list):
+        return tuple(value)
+    if annotation is Path and isinstance(value, str):
+        return Path(value)
+    return value
+
+
+class StrictConfig(BaseModel):
+    """Base of hevo's configuration models: unknown keys and silent type coercions are errors."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _lists_and_paths(cls, value: Any, info: ValidationInfo) -> Any:
+        field = cls.model_fields.get(info.field_name or "")
+        return value if field is None else loosen(field.annotation, value)
 
 
 class Frozen(BaseModel):
@@ -166,27 +202,124 @@ class Rollout(Frozen):
         "(for example ``{'timeline_events': 120, 'text_chars': 5000}``).")
 
 
+#: why an evaluation stopped: every planned case ran (``complete``); the selector's verdict was
+#: settled before every case ran (``settled``); the budget ran out (``budget``); the run was
+#: stopped, killed or lost rollouts to infrastructure errors (``interrupted``)
+StopReason = Literal["complete", "settled", "budget", "interrupted"]
+
+
 class Evaluation(Frozen):
-    """A harness commit evaluated on a case set."""
+    """A harness commit evaluated on cases: what was planned, what ran, and why it stopped.
+
+    ``rollouts`` are the rollouts that ran, never filler for those that did not. ``planned`` is
+    every case planned, in the order the loop runs them; it is empty in evaluations made before
+    it existed, and then the planned cases are the rollouts' cases. A planned case has an
+    *outcome* when it has a rollout that did not end in ``infra_error``: an infrastructure
+    failure says nothing about the harness, so no rate, interval or selector counts it, and an
+    evaluation that still holds one is not :attr:`decidable`.
+    """
 
     harness_commit: str
     case_set: str
     rollouts: tuple[Rollout, ...]
+    planned: tuple[Case, ...] = Field(
+        default=(), description="Cases planned, in run order (empty: the rollouts' cases).")
+    stop: StopReason = Field(default="complete", description="Why the evaluation stopped.")
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Evaluation:
+        seen: set[str] = set()
+        for r in self.rollouts:
+            if r.case.key in seen:
+                raise ValueError(f"case {r.case.key} has two rollouts in one evaluation")
+            seen.add(r.case.key)
+        if self.planned:
+            keys = [c.key for c in self.planned]
+            if len(set(keys)) != len(keys):
+                raise ValueError("an evaluation plans each case once")
+            missing = seen - set(keys)
+            if missing:
+                raise ValueError(f"rollouts of unplanned cases: {', '.join(sorted(missing)[:5])}")
+        return self
+
+    # ---- what was planned
+    @property
+    def planned_cases(self) -> tuple[Case, ...]:
+        """The planned cases in run order (the rollouts' cases for an old evaluation)."""
+        return self.planned or tuple(r.case for r in self.rollouts)
+
+    @property
+    def n_planned(self) -> int:
+        return len(self.planned) if self.planned else len(self.rollouts)
+
+    # ---- what ran
+    def results(self) -> dict[str, bool]:
+        """Case key -> success, for the planned cases that have an outcome (infrastructure
+        errors excluded), in run order."""
+        return {r.case.key: r.success for r in self.rollouts
+                if r.exit_reason != ExitReason.infra_error}
+
+    @property
+    def n_run(self) -> int:
+        """Planned cases with an outcome."""
+        return sum(r.exit_reason != ExitReason.infra_error for r in self.rollouts)
 
     @property
     def successes(self) -> int:
-        return sum(r.success for r in self.rollouts)
+        """Successes among the cases with an outcome."""
+        return sum(r.success and r.exit_reason != ExitReason.infra_error for r in self.rollouts)
 
     @property
     def n(self) -> int:
+        """Rollouts recorded, infrastructure errors included (kept for old callers; say
+        :attr:`n_planned` or :attr:`n_run`)."""
         return len(self.rollouts)
 
     @property
     def rate(self) -> float:
-        return self.successes / self.n if self.rollouts else 0.0
+        """Successes per case with an outcome (0.0 when none ran)."""
+        n = self.n_run
+        return self.successes / n if n else 0.0
+
+    def infra_errors(self) -> tuple[Rollout, ...]:
+        """Rollouts that ended in ``infra_error`` after their retries: no evidence either way."""
+        return tuple(r for r in self.rollouts if r.exit_reason == ExitReason.infra_error)
+
+    @property
+    def n_infra(self) -> int:
+        return len(self.infra_errors())
+
+    def unrun(self) -> tuple[Case, ...]:
+        """Planned cases without an outcome (not run yet, stopped early, or infra errors)."""
+        have = self.results()
+        return tuple(c for c in self.planned_cases if c.key not in have)
+
+    @property
+    def complete(self) -> bool:
+        """Every planned case has an outcome."""
+        return self.n_run == self.n_planned
+
+    @property
+    def decidable(self) -> bool:
+        """No rollout ended in an infrastructure error (a selector may decide on it)."""
+        return self.n_infra == 0
 
     def by_case(self) -> dict[str, Rollout]:
+        """Case key -> rollout, for every rollout recorded (infrastructure errors included)."""
         return {r.case.key: r for r in self.rollouts}
+
+    def restrict(self, cases: Sequence[Case], stop: StopReason | None = None) -> Evaluation:
+        """The same harness's evaluation planned on ``cases`` (in that order), with the rollouts
+        it has of them."""
+        keys = {c.key for c in cases}
+        return Evaluation(harness_commit=self.harness_commit, case_set=self.case_set,
+                          rollouts=tuple(r for r in self.rollouts if r.case.key in keys),
+                          planned=tuple(cases), stop=self.stop if stop is None else stop)
+
+    def summary(self, label: str = "") -> EvaluationSummary:
+        return EvaluationSummary(label=label, commit=self.harness_commit, n=self.n_planned,
+                                 n_run=self.n_run, successes=self.successes,
+                                 n_infra=self.n_infra, stop=self.stop)
 
     @property
     def usage(self) -> Usage:
@@ -196,12 +329,31 @@ class Evaluation(Frozen):
         return total
 
 
+class EvaluationSummary(Frozen):
+    """The counts of an :class:`Evaluation`, as the journal and ``hevo status`` keep them."""
+
+    label: str = ""
+    commit: str = ""
+    n: int = Field(ge=0, description="Cases planned.")
+    n_run: int = Field(ge=0, description="Planned cases with an outcome.")
+    successes: int = Field(ge=0, description="Successes among them.")
+    n_infra: int = Field(default=0, ge=0, description="Rollouts that ended in infra_error.")
+    stop: StopReason = "complete"
+
+
 class Decision(Frozen):
-    """A selector's verdict on a challenger."""
+    """A selector's verdict on a challenger.
+
+    ``request > 0`` is not a verdict yet: the selector asks the loop for that many more paired
+    cases of the training distribution (see :meth:`SelectorContext.request_cases`); the loop
+    runs them under both harnesses and asks again.
+    """
 
     promote: bool
     reason: str
     statistic: dict[str, float] = Field(default_factory=dict)
+    request: int = Field(default=0, ge=0, description="More paired cases asked for before the "
+                         "verdict (0: this is the verdict).")
 
 
 GateCheck = Literal[
@@ -265,3 +417,10 @@ class Round(Frozen):
     usage: Usage = Usage()
     saved_rollouts: int = Field(default=0, description="Challenger rollouts not run because "
                                 "the decision was settled early.")
+    champion_result: EvaluationSummary | None = Field(
+        default=None, description="The champion's evaluation the decision used (None in rounds "
+        "journaled before it existed).")
+    challenger_result: EvaluationSummary | None = Field(
+        default=None, description="The challenger's evaluation: cases planned, run, successes.")
+    extra_cases: int = Field(default=0, ge=0, description="Cases of the training tasks the "
+                             "selector asked for beyond the training sample in this round.")

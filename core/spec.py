@@ -10,7 +10,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from .errors import SpecError, suggest, unknown_name
-from .models import Case, CaseSet
+from .models import Case, CaseSet, StrictConfig
 
 KIND_OF_SECTION = {
     "simulator": "simulator",
@@ -22,8 +22,8 @@ KIND_OF_SECTION = {
 }
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+class _Strict(StrictConfig):
+    model_config = ConfigDict(extra="forbid", strict=True)
 
 
 class PluginSection(BaseModel):
@@ -202,11 +202,21 @@ class CampaignSpec(_Strict):
         return {"type": sec.type, **(sec.model_extra or {})}
 
 
+#: strict types: what a value must be (YAML ``true`` is no number, ``'90'`` is no float)
+_WRONG_TYPE = {
+    "int_type": "expected a whole number",
+    "float_type": "expected a number",
+    "bool_type": "expected true or false",
+    "string_type": "expected a string",
+}
+
 _FIX = {
     "missing": "add it",
     "extra_forbidden": "remove it (or check its spelling)",
     "int_parsing": "use a whole number",
     "int_type": "use a whole number",
+    "float_type": "use a number (unquoted)",
+    "bool_type": "use true or false (unquoted)",
     "float_parsing": "use a number",
     "bool_parsing": "use true or false",
     "greater_than_equal": "raise it",
@@ -242,6 +252,14 @@ def pydantic_problems(e: ValidationError, prefix: str = "", model: type[BaseMode
             allowed = sorted(model.model_fields)
             key = str(err["loc"][-1])
             fix = f"remove it. {suggest(key, allowed)}Allowed here: {', '.join(allowed)}"
+        elif err["type"] == "model_type" and err.get("ctx", {}).get("class_name") == \
+                "PluginSection":
+            value = err.get("input")
+            msg = f"a plugin section is a mapping with a type, not {value!r}"
+            fix = (f"write `{where}: {{type: {value}}}`" if isinstance(value, str)
+                   else f"write `{where}: {{type: NAME}}` (see `hevo plugins`)")
+        elif err["type"] in _WRONG_TYPE:
+            msg = f"{_WRONG_TYPE[err['type']]}, not {err.get('input')!r}"
         line = f"{where}: {msg}" + (f"; fix: {fix}" if fix else "")
         if line not in seen:
             seen.add(line)

@@ -72,7 +72,7 @@ def test_schema(hevo_cli: Cli) -> None:
 
 def test_schema_validates_a_real_spec(hevo_cli: Cli,
                                       fake_campaign: Callable[..., FakeCampaign]) -> None:
-    jsonschema = __import__("pytest").importorskip("jsonschema")
+    import jsonschema  # a test dependency: this test must run, never skip
     import yaml
 
     schema = json.loads(hevo_cli("schema").stdout)

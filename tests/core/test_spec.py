@@ -204,8 +204,10 @@ def test_invalid_baseline_manifest(fake_campaign: Callable[..., FakeCampaign], m
 def test_the_baseline_manifest_is_read_from_the_ref_not_the_checkout(
         fake_campaign: Callable[..., FakeCampaign]) -> None:
     c = fake_campaign()
-    (c.harness / "harness.yaml").write_text("broken: [\n")  # uncommitted
-    load_spec(c.spec_path)
+    (c.harness / "harness.yaml").write_text("broken: [\n")  # uncommitted: not the baseline
+    assert load_spec(c.spec_path).harness.ref == "main"
+    git(c.harness, "commit", "-qam", "now it is the baseline")  # committed: the same bytes fail
+    assert "harness.ref: the harness at 'main' is not valid" in str(_error(c.spec_path))
 
 
 # --------------------------------------------------------------------------- what a good spec gives
@@ -288,4 +290,21 @@ def test_cli_validate_good_spec(fake_campaign: Callable[..., FakeCampaign],
 def test_corpus_specs_are_yaml_round_trippable() -> None:
     # the corpus is data: each entry must still be a mapping a user could write
     for _, overrides, _ in CORPUS:
-        yaml.safe_load(yaml.safe_dump(merge(BASE_SPEC, overrides)))
+        raw = merge(BASE_SPEC, overrides)
+        assert isinstance(raw, dict)
+        assert yaml.safe_load(yaml.safe_dump(raw)) == raw
+
+
+def test_values_of_the_wrong_type_are_errors_not_coercions(
+        fake_campaign: Callable[..., FakeCampaign]) -> None:
+    c = fake_campaign(rounds=True, early_stop="yes", rollout={"time_limit_s": "90"},
+                      selector="champion_challenger",
+                      executor={"type": "local", "workers": 1.5})
+    msg = str(_error(c.spec_path))
+    assert "rounds: expected a whole number, not True" in msg
+    assert "early_stop: expected true or false, not 'yes'" in msg
+    assert "rollout.time_limit_s: expected a number, not '90'" in msg
+    assert "write `selector: {type: champion_challenger}`" in msg
+    assert "PluginSection" not in msg  # no internal class names
+    ok = fake_campaign(rollout={"time_limit_s": 90}, executor={"type": "local", "workers": 1})
+    assert ok.load().rollout.time_limit_s == 90.0  # a whole number is a number
