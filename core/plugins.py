@@ -2,7 +2,8 @@
 
 Builtins (``hevo.plugins.builtin``) are registered exactly like third-party plugins, which arrive
 through the ``hevo`` entry-point group. ``HEVO_DISABLE_PLUGINS=a,b`` blocks named entry points,
-distributions or plugins (``name`` or ``kind:name``; a name that blocks nothing is an error); ``HEVO_DISABLE_PLUGIN_AUTOLOAD=1`` loads builtins only;
+distributions or plugins (``name`` or ``kind:name``; a name that blocks nothing is an error);
+``HEVO_DISABLE_PLUGIN_AUTOLOAD=1`` loads builtins only;
 ``HEVO_PLUGINS=module,module`` registers plugin modules that are not packaged (worker processes
 inherit it, so a local plugin works in rollouts too).
 """
