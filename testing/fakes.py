@@ -305,6 +305,11 @@ class FakeAgent(TaskAgent):
             while True:
                 time.sleep(1)
         res = session.call("locate", {"name": "block"})
+        if "center" not in (res.data or {}):
+            raise RuntimeError(
+                "fake_agent needs a `locate` tool that returns data.center for an object named "
+                "'block': hevo.testing's fake harness on the `fake` simulator (for a real "
+                f"simulator use the `scripted` agent and the baseline harness); got: {res.text!r}")
         x, y, z = res.data["center"]
         x, y = x + rng.normal(0, c.noise), y + rng.normal(0, c.noise)
         off = float(session.guide.get("grasp_offset", 0.0))
