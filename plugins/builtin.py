@@ -17,20 +17,23 @@ def hevo_register_selectors() -> list[type[Any]]:
 
 @hookimpl
 def hevo_register_executors() -> list[type[Any]]:
+    from .executors.batched import BatchedExecutor
     from .executors.local import LocalExecutor
     from .executors.ray import RayExecutor
 
-    return [LocalExecutor, RayExecutor]
+    return [LocalExecutor, RayExecutor, BatchedExecutor]
 
 
 @hookimpl
 def hevo_register_simulators() -> list[type[Any]]:
     from .simulators.libero import LiberoSimulator
+    from .simulators.mjwarp import MjwarpSimulator
     from .simulators.pybullet import PybulletSimulator
     from .simulators.robocasa import RobocasaSimulator
     from .simulators.robosuite import RobosuiteSimulator
 
-    return [RobosuiteSimulator, LiberoSimulator, PybulletSimulator, RobocasaSimulator]
+    return [RobosuiteSimulator, LiberoSimulator, PybulletSimulator, RobocasaSimulator,
+            MjwarpSimulator]
 
 
 @hookimpl
