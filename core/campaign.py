@@ -45,6 +45,7 @@ from .models import (
     Usage,
 )
 from .plugins import Registry, registry
+from .redact import redact_json
 from .seeding import rollout_seed, stable_seed
 from .spec import CampaignSpec, dump_resolved
 
@@ -111,10 +112,12 @@ class Campaign:
     # ------------------------------------------------------------------ setup
     def _prepare(self) -> None:
         self.dir.mkdir(parents=True, exist_ok=True)
-        resolved = dump_resolved(self.spec)
+        # secrets (an agent's api_key in the spec) never reach the run directory; both sides of
+        # the resume comparison are redacted alike
+        resolved = redact_json(dump_resolved(self.spec))
         spec_file = self.dir / "spec.json"
         if spec_file.exists():
-            old = json.loads(spec_file.read_text())
+            old = redact_json(json.loads(spec_file.read_text()))
             diffs = _diff(old, resolved, skip=MUTABLE_FIELDS)
             if diffs:
                 raise ResumeError(
@@ -148,13 +151,11 @@ class Campaign:
         return {k: self.spec.section(k) for k in ("simulator", "interface", "agent")}
 
     def _build(self) -> None:
-        self.optimizer: Optimizer = self.reg.build("optimizer", self.spec.section("optimizer"))  # type: ignore[assignment]
-        self.selector: Selector = self.reg.build("selector", self.spec.section("selector"))  # type: ignore[assignment]
-        self.executor: Executor = self.reg.build("executor", self.spec.section("executor"))  # type: ignore[assignment]
-        agent_cls = self.reg.get("agent", self.spec.agent.type)
-        sec = self.spec.section("agent")
-        sec.pop("type")
-        self.agent_probe: TaskAgent = agent_cls(agent_cls.Config(**sec))  # type: ignore[assignment]
+        self.optimizer: Optimizer = self.reg.build("optimizer", self.spec.section("optimizer"))
+        self.selector: Selector = self.reg.build("selector", self.spec.section("selector"))
+        self.executor: Executor = self.reg.build("executor", self.spec.section("executor"))
+        # the driver's own instance, for its preflight and `deterministic`: it never runs
+        self.agent_probe: TaskAgent = self.reg.build("agent", self.spec.section("agent"))
         from .sandbox import check_available
 
         # untrusted code never runs unsandboxed unless the spec says `sandbox: {mode: off}`

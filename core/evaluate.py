@@ -27,6 +27,7 @@ from .contracts import Executor, RolloutJob
 from .errors import HarnessError, HevoError, SpecError, unknown_name
 from .models import Case, CaseSet, Evaluation, Rollout, Usage
 from .plugins import KIND_LABEL, Registry, registry
+from .redact import redact_json
 from .spec import CampaignSpec, load_spec, pydantic_problems
 
 
@@ -273,9 +274,9 @@ def evaluate_grid(spec_path: Path, harness_refs: Sequence[str] | None = None,
             cdir = out / "cells" / f"{_slug(hlabel)}__{_slug(a.label)}-{key[:10]}"
             cell_dirs[(hlabel, a.label)] = cdir
             cdir.mkdir(parents=True, exist_ok=True)
-            (cdir / "cell.json").write_text(json.dumps(
+            (cdir / "cell.json").write_text(json.dumps(redact_json(
                 {"harness": hlabel, "commit": sha, "agent": a.label, "section": a.section,
-                 "case_set": caseset.name}, indent=1, default=str))
+                 "case_set": caseset.name}), indent=1, default=str))
             label = f"{hlabel}/{a.label}"
             got: dict[str, Rollout] = {}
             for c in caseset.cases:
@@ -333,7 +334,7 @@ def evaluate_grid(spec_path: Path, harness_refs: Sequence[str] | None = None,
         from .sandbox import check_available
 
         check_available(spec.sandbox.mode)
-        executor: Executor = reg.build("executor", spec.section("executor"))  # type: ignore[assignment]
+        executor: Executor = reg.build("executor", spec.section("executor"))
         try:
             executor.run(jobs, on_done, should_drain=over_budget)
         finally:
@@ -362,7 +363,7 @@ def evaluate_grid(spec_path: Path, harness_refs: Sequence[str] | None = None,
                     out_dir=out, stopped=stopped)
     from .journal import atomic_write
 
-    atomic_write(out / "grid.json", json.dumps(grid.to_json(), indent=1))
+    atomic_write(out / "grid.json", json.dumps(redact_json(grid.to_json()), indent=1))
     atomic_write(out / "grid.md", grid.markdown())
     if say:
         say(f"hevo eval: done in {time.monotonic() - t0:.1f} s; grid in {out / 'grid.md'}")

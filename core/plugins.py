@@ -14,12 +14,21 @@ import importlib
 import os
 from dataclasses import dataclass
 from importlib.metadata import entry_points
-from typing import Any
+from typing import Any, Literal, overload
 
 import pluggy
 
 from . import hookspecs
-from .contracts import PLUGIN_KINDS, Plugin
+from .contracts import (
+    PLUGIN_KINDS,
+    Executor,
+    Interface,
+    Optimizer,
+    Plugin,
+    Selector,
+    Simulator,
+    TaskAgent,
+)
 from .errors import PluginError, suggest, unknown_name
 
 GROUP = "hevo"
@@ -168,11 +177,31 @@ class Registry:
         return [i for k in _HOOK_OF_KIND for i in sorted(self._by_kind[k].values(),
                                                           key=lambda x: x.name)]
 
+    @overload
+    def build(self, kind: Literal["simulator"], section: dict[str, Any]) -> Simulator: ...
+    @overload
+    def build(self, kind: Literal["interface"], section: dict[str, Any]) -> Interface: ...
+    @overload
+    def build(self, kind: Literal["agent"], section: dict[str, Any]) -> TaskAgent: ...
+    @overload
+    def build(self, kind: Literal["optimizer"], section: dict[str, Any]) -> Optimizer: ...
+    @overload
+    def build(self, kind: Literal["selector"], section: dict[str, Any]) -> Selector: ...
+    @overload
+    def build(self, kind: Literal["executor"], section: dict[str, Any]) -> Executor: ...
+    @overload
+    def build(self, kind: str, section: dict[str, Any]) -> Plugin: ...
+
     def build(self, kind: str, section: dict[str, Any]) -> Plugin:
-        """Instantiate a plugin from a spec section ``{"type": name, **config}``."""
+        """Instantiate a plugin from a spec section ``{"type": name, **config}``, typed by its
+        kind (``build("selector", ...)`` is a :class:`~hevo.core.Selector`)."""
         section = dict(section)
         cls = self.get(kind, section.pop("type"))
-        return cls(cls.Config(**section))
+        obj = cls(cls.Config(**section))
+        base = PLUGIN_KINDS[kind]
+        if not isinstance(obj, base):  # registration checked the class; this keeps mypy honest
+            raise PluginError(f"{cls.__qualname__} is not a {base.__name__}")
+        return obj
 
     # observer hooks, always called with keywords
     def notify(self, hook: str, **kwargs: Any) -> None:

@@ -190,7 +190,8 @@ def _harness_zygote(w: RolloutWorld, job: RolloutJob) -> Zygote:
                                           env=sandbox.base_env(), nested=True, wall_s=None)
         return Zygote("harness", policy, root)
 
-    return w.zygote("harness", key, start)
+    z: Zygote = w.zygote("harness", key, start)
+    return z
 
 
 MODULES_INSIDE = "/hevo-modules"
@@ -243,7 +244,8 @@ def _agent_zygote(w: RolloutWorld, job: RolloutJob, agent: TaskAgent) -> Zygote:
                                           network=network, env=env, nested=True, wall_s=None)
         return Zygote("agent", policy, None, preload=(type(agent).__module__,))
 
-    return w.zygote("agent", key, start)
+    z: Zygote = w.zygote("agent", key, start)
+    return z
 
 
 # --------------------------------------------------------------------------- the harness side
@@ -686,20 +688,3 @@ def _pick_frames(session: AgentSession, controls: Controls, limit: int) -> tuple
         images = [images[i] for i in idx]
     return tuple(FrameBlob(event=ev, data=data, format="jpg" if fmt in ("jpg", "jpeg") else "png")
                  for ev, data, fmt in images)
-
-
-def attach_frames(timeline: tuple[TimelineEvent, ...], frames: list[tuple[int, str]]
-                  ) -> tuple[TimelineEvent, ...]:
-    """Attach stored frame paths to the events they belong to."""
-    by_event: dict[int, list[str]] = {}
-    for ev, path in frames:
-        by_event.setdefault(ev, []).append(path)
-    return tuple(e.model_copy(update={"images": tuple(by_event[i])}) if i in by_event else e
-                 for i, e in enumerate(timeline))
-
-
-def read_record(path: Path) -> Rollout | None:
-    try:
-        return Rollout.model_validate_json(path.read_text())
-    except (OSError, ValueError):
-        return None

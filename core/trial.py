@@ -100,8 +100,8 @@ def try_case(spec_path: Path, case: str | Case, harness_ref: str | None = None,
     harness_dir = exported.path
 
     components = {k: spec.section(k) for k in ("simulator", "interface", "agent")}
-    case_set = (spec.heldout_set() if spec.heldout_set() is not None
-                and c in spec.heldout_set().cases else spec.train_set())  # type: ignore[union-attr]
+    heldout = spec.heldout_set()
+    case_set = heldout if heldout is not None and c in heldout.cases else spec.train_set()
     job = RolloutJob(
         case=c, harness_commit=sha, harness_dir=str(harness_dir), run_dir=str(out),
         record_path=str(records.record_path(out, "try", c)), components=components,

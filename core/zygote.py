@@ -210,10 +210,10 @@ def main(argv: list[str] | None = None) -> int:
         if op == "exit" or not op:
             break
         if op == "kill":
-            pid = msg.get("pid")
-            if isinstance(pid, int) and pid in children:
+            victim = msg.get("pid")
+            if isinstance(victim, int) and victim in children:
                 try:
-                    os.kill(pid, signal.SIGKILL)
+                    os.kill(victim, signal.SIGKILL)
                 except ProcessLookupError:
                     pass
             for fd in fds:

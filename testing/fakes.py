@@ -230,7 +230,7 @@ class FakeControls(Controls):
         if name != "block":
             raise ValueError(f"unknown object {name!r}; objects: block")
         g = np.linspace(-0.02, 0.02, 5)
-        pts = np.array([[x, y, 0.0] for x in g for y in g]) + self.scene.block
+        pts: np.ndarray = np.array([[x, y, 0.0] for x in g for y in g]) + self.scene.block
         return pts + self.bias
 
     def frames(self) -> list[tuple[str, bytes]]:
