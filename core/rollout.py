@@ -45,7 +45,7 @@ from .harness_host import (
     pose_to_wire,
 )
 from .ipc import Channel, PeerTimeout, ProtocolError
-from .models import ExitReason, Rollout, TimelineEvent, Usage
+from .models import ExitReason, Rollout, Usage
 from .session import AgentSession
 from .tools import ToolResult
 
