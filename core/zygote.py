@@ -82,11 +82,41 @@ def _drop_privileges(libc: Any, become_sandbox_user: bool) -> None:
     _check(libc.prctl(_PR_SET_NO_NEW_PRIVS, 1, 0, 0, 0), "no_new_privs")
 
 
+def _private_tmp(libc: Any) -> None:
+    """A fresh ``/tmp`` for this child, with the sandbox's binds under ``/tmp`` (a test's trace
+    file, a Ray runtime's module copy) bound again at their places, read-only where they were."""
+    binds: list[tuple[str, bool]] = []
+    with open("/proc/self/mountinfo") as f:
+        for line in f:
+            parts = line.split()
+            point, opts = parts[4], parts[5].split(",")
+            if point.startswith("/tmp/"):
+                binds.append((point, "ro" in opts))
+    old = os.open("/tmp", os.O_PATH | os.O_DIRECTORY)  # the old /tmp, reachable once covered
+    try:
+        _mount(libc, "tmpfs", "/tmp", "tmpfs", _MS_NOSUID | _MS_NODEV)
+        os.chmod("/tmp", 0o1777)
+        for point, ro in sorted(binds, key=lambda b: b[0].count("/")):
+            src = f"/proc/self/fd/{old}/{point[len('/tmp/'):]}"
+            if not os.path.lexists(src):
+                continue
+            os.makedirs(os.path.dirname(point), mode=0o755, exist_ok=True)
+            if os.path.isdir(src):
+                os.makedirs(point, exist_ok=True)
+            elif not os.path.exists(point):
+                open(point, "a").close()
+            _mount(libc, src, point, None, _MS_BIND)
+            if ro:
+                _mount(libc, "none", point, None, _MS_REMOUNT | _MS_BIND | _MS_RDONLY)
+    finally:
+        os.close(old)
+
+
 def _enter_private_namespace(libc: Any, tree_src: str | None) -> None:
     """In a child that is PID 1 of a fresh PID and mount namespace: make its view private."""
     _mount(libc, "none", "/", None, _MS_REC | _MS_PRIVATE)
     _mount(libc, "proc", "/proc", "proc", _MS_NOSUID | _MS_NODEV)
-    _mount(libc, "tmpfs", "/tmp", "tmpfs", _MS_NOSUID | _MS_NODEV)
+    _private_tmp(libc)
     if tree_src is not None:
         _mount(libc, tree_src, "/harness", None, _MS_BIND | _MS_REC)
         _mount(libc, "none", "/harness", None,

@@ -276,10 +276,15 @@ class FakeAgent(TaskAgent):
         return self.config.noise == 0
 
     def sandbox_paths(self) -> list[tuple[str, bool]]:
-        # the test's trace file and markers live outside the agent's sandbox: let it write there
+        # the test's trace file and markers live outside the agent's sandbox: let it write
+        # there, and nowhere else (the file itself is bound, not the folder around it)
         out = []
         if self.config.trace_file:
-            out.append((str(Path(self.config.trace_file).resolve().parent), True))
+            trace = Path(self.config.trace_file).resolve()
+            trace.parent.mkdir(parents=True, exist_ok=True)
+            trace.touch()
+            trace.chmod(0o666)
+            out.append((str(trace), True))
         if self.config.die_once_dir:
             d = Path(self.config.die_once_dir).resolve()
             d.mkdir(parents=True, exist_ok=True)
