@@ -21,7 +21,7 @@ The journal is read defensively: a field an older run lacks is shown as unknown,
 newer runs add (planned and run case counts, intervals, stop reasons) are shown when present.
 Everything the optimizer or a task agent wrote (commit messages, diffs, timeline text) is
 untrusted: the page puts it in the DOM only as text, and its Content-Security-Policy allows no
-network access at all.
+network access at all. Secrets are redacted (``core/redact.py``) from everything the page shows.
 """
 
 from __future__ import annotations
@@ -586,16 +586,30 @@ def build_model(run_dirs: Sequence[Path], urls: Urls, mode: str = "static",
     gits = gits if gits is not None else {}
     runs = []
     for i, d in enumerate(run_dirs):
-        started = next((r for r in read_journal(d) if r["event"] == "campaign_started"), {})
-        spec = _read_json(d / "spec.json") or {}
-        repo = started.get("harness") or (spec.get("harness") or {}).get("repo")
-        key = str(repo or "")
+        key = _repo_key(d)
         if key not in gits:
-            gits[key] = GitReader(Path(repo) if repo else None)
+            gits[key] = GitReader(Path(key) if key else None)
         own = [*live_dirs, d / "live"]
         runs.append(load_run(d, i, urls, gits[key], own))
     return {"format": FORMAT, "mode": mode, "generated": time.strftime("%Y-%m-%d %H:%M:%S"),
             "runs": runs, "signatures": _signature_meanings()}
+
+
+def _repo_key(run_dir: Path) -> str:
+    """The harness repository of a run, as its journal (else its spec) names it; '' if none."""
+    try:
+        with open(run_dir / "journal.jsonl", "rb") as f:
+            first = f.readline()
+    except OSError:
+        first = b""
+    try:
+        started = json.loads(first) if first.endswith(b"\n") else {}
+    except ValueError:
+        started = {}
+    if not isinstance(started, dict) or started.get("event") != "campaign_started":
+        started = {}
+    spec = _read_json(run_dir / "spec.json") or {}
+    return str(started.get("harness") or (spec.get("harness") or {}).get("repo") or "")
 
 
 def _signature_meanings() -> dict[str, str]:
@@ -622,9 +636,11 @@ def _inside(run_dir: Path, rel: str) -> Path | None:
 
 
 def record_path(run_dir: Path, label: str, slug: str) -> Path | None:
+    """A rollout's record, if there is one (the patterns leave no way out of ``rollouts/``)."""
     if not (_LABEL.match(label) and _SLUG.match(slug)):
         return None
-    return _inside(run_dir, f"rollouts/{label}/{slug}.json")
+    p = run_dir / "rollouts" / label / f"{slug}.json"
+    return p if p.is_file() else None
 
 
 def rollout_payload(run_dir: Path, idx: int, label: str, slug: str, urls: Urls,
@@ -645,15 +661,30 @@ def rollout_payload(run_dir: Path, idx: int, label: str, slug: str, urls: Urls,
         sigs = None  # a record of another version: shown without a signature
     frames: list[dict[str, Any]] = []
     index: dict[str, int] = {}
+    listed: dict[str, set[str]] = {}
+
+    def exists(rel: str) -> bool:
+        # the record's own names, checked lexically and against one listing of their folder
+        # (a stat per frame is most of the cost at 12 frames x thousands of rollouts)
+        parts = rel.split("/")
+        if rel.startswith("/") or "\0" in rel or any(x in ("", ".", "..") for x in parts):
+            return False
+        folder = "/".join(parts[:-1])
+        if folder not in listed:
+            try:
+                listed[folder] = set(os.listdir(run_dir / folder))
+            except OSError:
+                listed[folder] = set()
+        return parts[-1] in listed[folder]
 
     def frame(rel: Any, event: int | None) -> int | None:
-        if not isinstance(rel, str) or Path(rel).suffix.lower() not in _IMAGE_SUFFIXES:
+        if not isinstance(rel, str) or os.path.splitext(rel)[1].lower() not in _IMAGE_SUFFIXES:
             return None
         if rel in index:
             if event is not None and frames[index[rel]]["event"] is None:
                 frames[index[rel]]["event"] = event
             return index[rel]
-        if _inside(run_dir, rel) is None:
+        if not exists(rel):
             return None
         index[rel] = len(frames)
         frames.append({"path": rel, "event": event, "thumb": urls.thumb(idx, run_dir, rel),
@@ -667,11 +698,10 @@ def rollout_payload(run_dir: Path, idx: int, label: str, slug: str, urls: Urls,
         if not isinstance(e, dict):
             continue
         text, c1 = _cut(str(e.get("text") or ""), TEXT_CHARS)
-        data = e.get("data")
-        if data is not None:
-            dumped = json.dumps(data, default=str)
-            if len(dumped) > DATA_CHARS:
-                data, c1 = dumped[:DATA_CHARS], c1 + len(dumped) - DATA_CHARS
+        data = e.get("data")  # controller feedback and tool data: small, bounded by the record
+        if isinstance(data, str):
+            data, c = _cut(data, DATA_CHARS)
+            c1 += c
         cut_text += c1
         imgs = [k for k in (frame(p, i) for p in (e.get("images") or [])) if k is not None]
         timeline.append({"t": e.get("t"), "kind": e.get("kind"), "name": e.get("name"),
@@ -713,9 +743,19 @@ def jsonp(key: str, payload: Any) -> str:
 
 
 def script_json(obj: Any) -> str:
-    """JSON that is safe inside a ``<script>`` element and as JavaScript source."""
-    return (json.dumps(obj, default=str, separators=(",", ":"), ensure_ascii=False)
-            .replace("<", "\\u003c").replace(">", "\\u003e").replace("&", "\\u0026")
+    """JSON that is safe inside a ``<script>`` element and as JavaScript source, with secrets
+    redacted (everything the page or the server shows passes through here)."""
+    from .redact import redact, redact_json
+
+    text = json.dumps(obj, default=str, separators=(",", ":"), ensure_ascii=False)
+    clean = redact(text)  # on the text: five times faster than walking the data
+    if clean != text:
+        try:
+            json.loads(clean)
+        except ValueError:  # a replacement crossed a string's quotes: redact the data instead
+            clean = json.dumps(redact_json(obj), default=str, separators=(",", ":"),
+                               ensure_ascii=False)
+    return (clean.replace("<", "\\u003c").replace(">", "\\u003e").replace("&", "\\u0026")
             .replace("\u2028", "\\u2028").replace("\u2029", "\\u2029"))
 
 
@@ -781,9 +821,12 @@ def render_page(model: dict[str, Any], title: str = "hevo report") -> str:
 
 def _static_urls(out: Path, thumbs: bool) -> Urls:
     out_abs = out.resolve()
+    prefix: dict[Path, str] = {}
 
     def frame(i: int, run_dir: Path, rel: str) -> str:
-        return Path(os.path.relpath(run_dir.resolve() / rel, out_abs)).as_posix()
+        if run_dir not in prefix:
+            prefix[run_dir] = Path(os.path.relpath(run_dir.resolve(), out_abs)).as_posix()
+        return f"{prefix[run_dir]}/{rel}"
 
     def thumb(i: int, run_dir: Path, rel: str) -> str:
         if not thumbs:
@@ -804,43 +847,54 @@ def _write(path: Path, text: str) -> None:
 def write_html_report(paths: Sequence[Path], out: Path | None = None) -> dict[str, Any]:
     """Write the static page for run or sweep directories ``paths`` into ``out``.
 
-    Incremental: a rollout's file is rewritten only when its record is newer, a thumbnail only
-    when its frame is. Returns ``{"path", "runs", "rollouts", "thumbs", "seconds"}``."""
+    Incremental: a rollout's file is rewritten only when its record is newer, and written only
+    after its thumbnails (so an interrupted write is finished by the next). Returns
+    ``{"path", "runs", "rollouts", "thumbs", "seconds"}``."""
     t0 = time.monotonic()
     runs = discover_runs(paths)
     if out is None:
         out = runs[0] / "report" if len(runs) == 1 else Path("report")
     out.mkdir(parents=True, exist_ok=True)
-    stamp = out / "data" / "FORMAT"
-    fresh = not stamp.is_file() or stamp.read_text().strip() != FORMAT
     make = _thumbnailer()
+    stamp = out / "data" / "FORMAT"
+    fresh = (not stamp.is_file() or stamp.read_text().strip() != FORMAT
+             or (make is not None and not (out / "thumbs").is_dir()))
     urls = _static_urls(out, make is not None)
     gits: dict[str, GitReader] = {}
     model = build_model(runs, urls, "static", gits)
-    thumb_jobs: list[tuple[Path, Path]] = []
-    n_rollouts = 0
+    todo: list[tuple[Path, str, list[tuple[Path, Path]]]] = []
+    n_rollouts = made = 0
+
+    def flush() -> None:
+        nonlocal made
+        if make is not None:
+            made += _make_thumbs([j for _, _, jobs in todo for j in jobs], make)
+        for dst, text, _ in todo:
+            _write(dst, text)
+        todo.clear()
+
     for i, (run_dir, run) in enumerate(zip(runs, model["runs"], strict=True)):
         events = {(r.get("label"), r.get("case")): r for r in read_journal(run_dir)
                   if r["event"] == "rollout"}
-        for label in run["evals"]:
-            for case in {c for (lab, c) in events if lab == label}:
-                slug = slug_of(str(case))
-                rec = record_path(run_dir, label, slug)
-                if rec is None:
-                    continue
-                dst = out / "data" / f"run{i}" / "rollouts" / label / f"{slug}.js"
-                if fresh or not dst.exists() or dst.stat().st_mtime < rec.stat().st_mtime:
-                    p = rollout_payload(run_dir, i, label, slug, urls, events[(label, case)])
-                    if p is None:
-                        continue
-                    _write(dst, jsonp(f"rollout:{i}:{label}:{slug}", p))
-                    if make is not None:
-                        thumb_jobs += [(run_dir / f["path"], out / f["thumb"])
-                                       for f in p["frames"]]
-                n_rollouts += 1
-        git = gits[str(run.get("harness") or
-                       ((_read_json(run_dir / "spec.json") or {}).get("harness") or {})
-                       .get("repo") or "")]
+        for (label, case), ev in sorted(events.items(), key=lambda kv: str(kv[0])):
+            if not isinstance(label, str) or label not in run["evals"]:
+                continue
+            slug = slug_of(str(case))
+            rec = record_path(run_dir, label, slug)
+            if rec is None:
+                continue
+            n_rollouts += 1
+            dst = out / "data" / f"run{i}" / "rollouts" / label / f"{slug}.js"
+            if not fresh and dst.exists() and dst.stat().st_mtime >= rec.stat().st_mtime:
+                continue
+            p = rollout_payload(run_dir, i, label, slug, urls, ev)
+            if p is None:
+                continue
+            jobs = [(run_dir / f["path"], out / f["thumb"]) for f in p["frames"]]
+            todo.append((dst, jsonp(f"rollout:{i}:{label}:{slug}", p), jobs))
+            if len(todo) >= 200:
+                flush()
+        git = gits[_repo_key(run_dir)]
         for n in run["nodes"]:
             c = n["commit"]
             if not c or not _SHA.match(c):
@@ -848,7 +902,7 @@ def write_html_report(paths: Sequence[Path], out: Path | None = None) -> dict[st
             dst = out / "data" / f"run{i}" / "commits" / f"{c}.js"
             if fresh or not dst.exists():
                 _write(dst, jsonp(f"commit:{i}:{c}", commit_payload(git, c, n["git_parent"])))
-    made = _make_thumbs(thumb_jobs, make) if make is not None else 0
+    flush()
     (out / "index.html").write_text(render_page(model))
     _write(stamp, FORMAT + "\n")
     return {"path": out / "index.html", "runs": len(runs), "rollouts": n_rollouts,

@@ -137,14 +137,12 @@ class ReportServer:
         hit = self._run(i)
         if hit is None or not hr._SHA.match(sha):
             return None
-        idx, _ = hit
+        idx, run_dir = hit
         run = next((r for r in self.state()["runs"] if r["id"] == idx), None)
         node = next((n for n in (run or {}).get("nodes", []) if n["commit"] == sha), None)
         if run is None or node is None:
             return None  # only the campaign's own commits
-        git = self._gits.get(str(run.get("harness") or ""))
-        if git is None:
-            git = hr.GitReader(None)
+        git = self._gits.get(hr._repo_key(run_dir)) or hr.GitReader(None)
         return hr.jsonp(f"commit:{idx}:{sha}", hr.commit_payload(git, sha, node["git_parent"]))
 
     def image(self, i: str, rel: str, thumb: bool) -> tuple[bytes, str] | None:
@@ -246,7 +244,7 @@ def _handler(server: ReportServer) -> type[BaseHTTPRequestHandler]:
                            "application/json")
                 return
             if path == "/api/state":
-                self._send(HTTPStatus.OK, json.dumps(server.state(), default=str).encode(),
+                self._send(HTTPStatus.OK, hr.script_json(server.state()).encode(),
                            "application/json")
                 return
             parts = path.split("/")  # "", "r", i, what, ...

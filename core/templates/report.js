@@ -403,7 +403,8 @@
           else if (champ === '1' && isFail(code)) extra += ' loss';
         }
         const cls = code === '.' ? 'sn' : code === 'g' ? 'sg' : 's' + code;
-        html += `<td class="c ${cls}${extra}" data-k="${k}" data-i="${i}"></td>`;
+        const mark = extra.includes('gain') ? '▲' : extra.includes('loss') ? '▼' : '';
+        html += `<td class="c ${cls}${extra}" data-k="${k}" data-i="${i}">${mark}</td>`;
       }
       html += '</tr>';
     }
@@ -674,9 +675,9 @@
   }
   function frameFig(p, f, k, cls) {
     const img = h('img', { class: 'frame ' + cls, src: cls === 'final' ? f.full : f.thumb, alt: `frame ${k}`,
-      loading: cls === 'final' ? null : 'lazy', 'data-frame': k,
+      loading: cls === 'inline' ? 'lazy' : null, 'data-frame': k,
       onclick: () => showBox(p.frames, k) });
-    return h('figure', {}, img, h('figcaption', {}, cls === 'final' ? 'final frame' : `#${k}` +
+    return h('figure', {}, img, h('figcaption', {}, cls === 'final' ? 'the last frame' : `#${k}` +
       (f.event !== null && p.timeline[f.event] ? ` · ${Number(p.timeline[f.event].t).toFixed(1)} s` : '')));
   }
   function renderRollout(b, run, p) {
@@ -724,7 +725,7 @@
         if (e.kind === 'feedback') li.append(h('pre', {}, typeof e.data === 'string' ? e.data : JSON.stringify(e.data)));
         else li.append(h('details', {}, h('summary', {}, 'data'), h('pre', {}, txt)));
       }
-      if (e.images && e.images.length) li.append(h('div', { class: 'frames' }, e.images.map((k) => frameFig(p, p.frames[k], k, 'thumb'))));
+      if (e.images && e.images.length) li.append(h('div', { class: 'frames' }, e.images.map((k) => frameFig(p, p.frames[k], k, 'inline'))));
       ol.append(li);
     }
     put(b, ol);
@@ -796,25 +797,34 @@
     if (q.get('node')) openNode(S.run, q.get('node'));
     else if (q.get('rollout') && q.get('case')) openRollout(S.run, q.get('rollout'), q.get('case'));
   }
-  function renderRun() {
+  // the sections below the fold (the grid is most of the page's DOM) render after the first
+  // frame, so the summary, plot and lineage show at once
+  const later = (f) => requestAnimationFrame(() => setTimeout(f, 0));
+  function renderRun(then) {
     const run = DATA.runs[S.run] || DATA.runs[0];
     if (!run) return;
     renderLive(run);
     renderTree(run);
-    renderGrid(run);
-    renderHeldout(run);
-    renderCost(run);
+    const rest = () => {
+      renderGrid(run);
+      renderHeldout(run);
+      renderCost(run);
+      if (then) then();
+    };
+    if (then) later(rest); else rest();
   }
-  function renderAll() {
+  function renderAll(then) {
     const n = DATA.runs.length;
     $('#meta').textContent = `${n} campaign${n === 1 ? '' : 's'} · ${DATA.mode === 'serve' ? 'live, read-only' : 'written'} ${DATA.generated}`;
     if (!DATA.runs[S.run]) S.run = 0;
     renderSummary();
     renderPlot();
     renderTabs();
-    renderRun();
-    document.body.dataset.version = DATA.version || '';
-    document.body.dataset.rounds = DATA.runs.map((r) => r.rounds.filter((x) => !x.pending).length).join(',');
+    renderRun(() => {
+      document.body.dataset.version = DATA.version || '';
+      document.body.dataset.rounds = DATA.runs.map((r) => r.rounds.filter((x) => !x.pending).length).join(',');
+      then();
+    });
   }
   function refreshDrawer(old) {
     const d = S.drawer;
@@ -826,13 +836,16 @@
     }
   }
 
+  const ready = () => {
+    document.body.dataset.readyMs = String(Math.round(performance.now()));
+    document.body.dataset.ready = '1';
+  };
   if (!DATA.runs.length) {
     $('#main').textContent = 'no runs';
+    ready();
   } else {
-    renderAll();
-    fromHash();
+    renderAll(() => { fromHash(); ready(); });
   }
-  document.body.dataset.ready = '1';
 
   // ------------------------------------------------------------------ hevo serve: live updates
   if (DATA.mode === 'serve') {
@@ -848,7 +861,7 @@
           const old = DATA;
           DATA = next;
           for (const k of [...cache.keys()]) if (k.startsWith('rollout:')) cache.delete(k);
-          renderAll();
+          await new Promise((done) => renderAll(done));
           refreshDrawer(old);
         }
         status.textContent = '';

@@ -13,6 +13,7 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -238,7 +239,7 @@ def test_clicking_a_rollout_shows_its_frames(static_report: Path, quick_run: Pat
     assert len(rec["frames"]) >= 2
     thumbs = page.locator("#drawer .strip img.frame")
     assert thumbs.count() == len(rec["frames"])
-    page.wait_for_function("() => [...document.querySelectorAll('#drawer img.frame')]"
+    page.wait_for_function("() => [...document.querySelectorAll('#drawer img.thumb, #drawer img.final')]"
                            ".every(i => i.complete && i.naturalWidth > 0)")
     # thumbnails beside the page; the final frame is the original in the run directory
     srcs = page.eval_on_selector_all("#drawer .strip img.frame", "els => els.map(e => e.src)")
@@ -247,7 +248,7 @@ def test_clicking_a_rollout_shows_its_frames(static_report: Path, quick_run: Pat
     assert final.endswith(rec["frames"][-1])
     # the timeline: one entry per event, tool calls with their pictures
     assert page.locator("#drawer ol.timeline > li").count() == len(rec["timeline"])
-    assert page.locator("#drawer ol.timeline li.tool_call img.frame").count() == sum(
+    assert page.locator("#drawer ol.timeline li.tool_call img.inline").count() == sum(
         len(e["images"]) for e in rec["timeline"] if e["kind"] == "tool_call")
     sig = page.locator("#drawer .chip").all_inner_texts()
     assert ("success" in sig) == rec["success"]
@@ -331,7 +332,7 @@ def test_several_runs_overlay(quick_run: Path, tmp_path: Path,
     page.wait_for_selector("#run-tabs button[data-run='1'][aria-selected='true']")
     page.locator("#grid tbody tr").first.locator("td.c").first.click()
     page.wait_for_selector("#drawer-body[data-loaded='1']")
-    page.wait_for_function("() => [...document.querySelectorAll('#drawer img.frame')]"
+    page.wait_for_function("() => [...document.querySelectorAll('#drawer img.thumb, #drawer img.final')]"
                            ".every(i => i.complete && i.naturalWidth > 0)")
     assert "/sweep/b/run/rollouts/" in page.eval_on_selector("#drawer img.frame.final",
                                                              "e => e.src")
@@ -441,6 +442,135 @@ def test_not_a_run_directory(tmp_path: Path) -> None:
     res = hevo("report", tmp_path, "--html")
     assert res.returncode == 2
     assert "neither a run directory" in res.stderr and "Traceback" not in res.stderr
+
+
+# --------------------------------------------------------------------------- at campaign scale
+
+
+def synthetic_run(root: Path, rounds: int = 30, b: int = 100, frames: int = 12,
+                  with_frames: int = 100, events: int = 24) -> Path:
+    """A run directory shaped like a real campaign of ``rounds`` rounds at ``B = b`` (journal,
+    records, a harness repository with a commit per round); ``with_frames`` rollouts have
+    ``frames`` PNG frames each (the others name theirs but the files are not there)."""
+    import random
+
+    from hevo.testing.fakes import png_bytes
+
+    rng = random.Random(7)
+    repo = root / "harness"
+    init_harness(repo, str(FAKE_HARNESS))
+    run = root / "run"
+    (run / "rollouts").mkdir(parents=True)
+    spec = {"name": "synthetic", "rounds": rounds, "selector": {"type": "champion_challenger"},
+            "train": {"tasks": ["lift", "stack"]}, "heldout": {"tasks": ["lift", "stack"]},
+            "harness": {"repo": str(repo)}}
+    (run / "spec.json").write_text(json.dumps(spec))
+    recs: list[dict[str, Any]] = []
+
+    def add(event: str, **kw: Any) -> None:
+        recs.append({"seq": len(recs), "t": 1.7e9 + len(recs), "event": event, **kw})
+
+    import numpy as np
+
+    pic = png_bytes(np.random.default_rng(1).integers(0, 255, (240, 320, 3), dtype=np.uint8))
+    made = 0
+
+    def evaluate(sha: str, which: str, cases: list[str], p: float) -> int:
+        nonlocal made
+        label = f"{which}-{sha[:12]}"
+        add("evaluation_started", label=label, commit=sha, case_set=which, n=len(cases))
+        ok = 0
+        for c in cases:
+            success = rng.random() < p
+            ok += success
+            slug = hr.slug_of(c)
+            fdir = run / "rollouts" / label / slug
+            paths = [f"rollouts/{label}/{slug}/frame_{k:03d}.png" for k in range(frames)]
+            if made < with_frames:
+                fdir.mkdir(parents=True)
+                for path in paths:
+                    (run / path).write_bytes(pic)
+                made += 1
+            timeline = []
+            for k in range(events):
+                timeline.append({"t": k * 1.5, "kind": "tool_call" if k % 2 else "feedback",
+                                 "name": "move_to" if k % 2 else "execute",
+                                 "arguments": {"x": 0.1, "y": -0.2, "z": 0.9} if k % 2 else None,
+                                 "text": "reached=True holding=None " * 4 if k % 2 else "",
+                                 "data": {"reached": True, "residual_m": 0.001, "holding": None},
+                                 "is_error": False,
+                                 "images": [paths[k // 2]] if k % 2 and k // 2 < frames else []})
+            rec = {"case": {"task": c.split(":")[0], "seed": int(c.split(":")[1])},
+                   "harness_commit": sha, "agent": "scripted", "success": success,
+                   "exit_reason": "done", "timeline": timeline, "wall_s": 20.0, "turns": 12,
+                   "tool_calls": 12, "frames": paths, "instruction": "Lift the cube."}
+            (run / "rollouts" / label).mkdir(parents=True, exist_ok=True)
+            (run / "rollouts" / label / f"{slug}.json").write_text(json.dumps(rec))
+            add("rollout", label=label, case=c, success=success, exit_reason="done",
+                attempts=1, cached=False, wall_s=20.0, cost_usd=0.0, tokens=0)
+        add("evaluation_finished", label=label, commit=sha, case_set=which, successes=ok,
+            n=len(cases), saved=0)
+        return ok
+
+    train = [f"{t}:{i}" for t in ("lift", "stack") for i in range(b // 2)]
+    held = [f"{t}:{1000 + i}" for t in ("lift", "stack") for i in range(b // 2)]
+    base = git(repo, "rev-parse", "HEAD")
+    add("campaign_started", baseline=base, harness=str(repo), ref="main", rounds=rounds, b=b)
+    champ, p = base, 0.5
+    champ_ok = evaluate(base, "train", train, p)
+    for t in range(1, rounds + 1):
+        git(repo, "checkout", "-q", "--detach", champ)
+        (repo / "notes.md").write_text(f"round {t}\n")
+        git(repo, "add", "notes.md")
+        git(repo, "commit", "-q", "-m", f"round {t}: a change")
+        sha = git(repo, "rev-parse", "HEAD")
+        add("proposal", round=t, attempt=1, commit=sha, message="a change", usage={})
+        add("gate", round=t, attempt=1, commit=sha, passed=True, failures=[], reasons=[],
+            summary=f"round {t}: a change", result={"passed": True})
+        q = min(0.95, p + rng.uniform(-0.08, 0.06))
+        ok = evaluate(sha, "train", train, q)
+        promote = ok > champ_ok
+        add("round", round={"index": t, "champion": champ, "challenger": sha, "attempts": 1,
+                            "champion_successes": champ_ok, "challenger_successes": ok,
+                            "decision": {"promote": promote, "reason": "strictly better"
+                                         if promote else "not better", "statistic": {}},
+                            "summary": f"round {t}: a change", "saved_rollouts": 0})
+        if promote:
+            champ, p, champ_ok = sha, q, ok
+    for node, sha in (("final champion", champ), ("baseline", base)):
+        evaluate(sha, "heldout", held, p)
+        add("heldout", node=node, commit=sha, successes=0, n=len(held))
+    add("campaign_finished", champion=champ, baseline=base, rounds=rounds)
+    (run / "journal.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    return run
+
+
+@pytest.mark.slow
+@needs_browser
+def test_page_at_campaign_scale(tmp_path: Path, new_page: Callable[..., Page]) -> None:
+    """30 rounds x B=100 x 12 frames: the page holds every case x round cell and opens a
+    rollout's frames; the time it took is printed (docs/report.md), never asserted."""
+    t0 = time.monotonic()
+    run = synthetic_run(tmp_path)
+    made = time.monotonic() - t0
+    out = hr.write_html_report([run])
+    p = new_page()
+    t1 = time.monotonic()
+    page = p.open(Path(out["path"]).as_uri())
+    opened = time.monotonic() - t1
+    in_page = page.evaluate("+document.body.dataset.readyMs")
+    assert page.locator("#grid td.c").count() == 100 * (1 + 2 * 30)
+    assert page.locator("#tree .node[data-commit]").count() == 31
+    page.locator("#grid tbody tr").first.locator("td.c").first.click()
+    page.wait_for_function("() => document.querySelectorAll('#drawer .strip img.frame').length "
+                           "== 12 && [...document.querySelectorAll('#drawer img.thumb, "
+                           "#drawer img.final')].every(i => i.complete && i.naturalWidth > 0)")
+    assert p.errors == [] and p.blocked == []
+    size = Path(out["path"]).stat().st_size
+    print(f"\nsynthetic run made in {made:.1f} s; report written in {out['seconds']} s "
+          f"({out['rollouts']} rollouts, {out['thumbs']} thumbnails); index.html "
+          f"{size / 1e3:.0f} kB; opened in {opened:.2f} s (ready {in_page:.0f} ms after "
+          "navigation start)")
 
 
 # --------------------------------------------------------------------------- text outputs
