@@ -14,7 +14,9 @@ API
                       host's); ``"host"``: the host's (only for CLIs that call a model API)
     ``env``           the WHOLE environment inside; build it with :func:`base_env`
     ``cwd``           working directory inside
-    ``memory_mb cpu_s file_mb nproc nofile``  RLIMIT_AS, _CPU, _FSIZE, _NPROC, _NOFILE (None: none)
+    ``memory_mb cpu_s file_mb nproc nofile``  RLIMIT_DATA (private writable memory; not
+                      RLIMIT_AS, which JS runtimes cannot live under), _CPU, _FSIZE, _NPROC,
+                      _NOFILE (None: none)
     ``tmp_mb``        size of the private ``/tmp`` (a tmpfs) and ``/dev/shm``
     ``output_bytes``  console output kept when captured (head and tail; the cut is counted)
     ``wall_s``        wall-clock limit of the whole step (None: none)
@@ -136,7 +138,7 @@ class SandboxPolicy(BaseModel):
                                              "of its own; `host`: the host's.")
     env: dict[str, str] = Field(default_factory=dict, description="The whole environment.")
     cwd: str = Field("/", description="Working directory inside.")
-    memory_mb: int | None = Field(4096, ge=16, description="RLIMIT_AS, MiB.")
+    memory_mb: int | None = Field(4096, ge=16, description="RLIMIT_DATA, MiB.")
     cpu_s: int | None = Field(3600, ge=1, description="RLIMIT_CPU, seconds (per process).")
     file_mb: int | None = Field(256, ge=1, description="RLIMIT_FSIZE, MiB.")
     nproc: int | None = Field(256, ge=1, description="RLIMIT_NPROC (processes and threads).")
@@ -467,7 +469,9 @@ os._exit(os.WEXITSTATUS(status))
 def _rlimits(p: SandboxPolicy) -> dict[str, tuple[int, int]]:
     out: dict[str, tuple[int, int]] = {"RLIMIT_CORE": (0, 0)}
     if p.memory_mb is not None:
-        out["RLIMIT_AS"] = (p.memory_mb << 20, p.memory_mb << 20)
+        # RLIMIT_DATA (private writable memory), not RLIMIT_AS: V8 and JSC reserve far more
+        # address space than they touch, and Codex's code mode dies under a 4 GiB RLIMIT_AS
+        out["RLIMIT_DATA"] = (p.memory_mb << 20, p.memory_mb << 20)
     if p.cpu_s is not None:
         # soft < hard: the soft limit sends SIGXCPU, which names the cause; SIGKILL follows
         out["RLIMIT_CPU"] = (p.cpu_s, p.cpu_s + 2)
@@ -480,7 +484,7 @@ def _rlimits(p: SandboxPolicy) -> dict[str, tuple[int, int]]:
     return out
 
 
-_PRLIMIT_OPT = {"RLIMIT_CORE": "core", "RLIMIT_AS": "as", "RLIMIT_CPU": "cpu",
+_PRLIMIT_OPT = {"RLIMIT_CORE": "core", "RLIMIT_DATA": "data", "RLIMIT_CPU": "cpu",
                 "RLIMIT_FSIZE": "fsize", "RLIMIT_NPROC": "nproc", "RLIMIT_NOFILE": "nofile"}
 
 

@@ -1,9 +1,12 @@
 """Shared machinery of the CLI agents (Codex, Claude Code), task agents and optimizers alike.
 
-Finding the binary (with the npm package to install when it is missing), a clean environment with
-telemetry off, spawning in its own process group, reading a JSONL event stream without blocking,
-killing the whole process tree, and the pump loop that serves a rollout's tools over MCP to a CLI
-while it runs. Nothing here imports more than the standard library at import time.
+Finding the binary (with the npm package to install when it is missing), the host folders it needs
+inside a sandbox, an environment of hevo's allowlist plus the CLI's own variables (its API key and
+nothing else of the caller's), spawning it (in a sandbox of :mod:`hevo.core.sandbox` when given a
+policy, else in its own process group), reading a JSONL event stream without blocking, killing
+the whole process tree, and the pump loop that serves a rollout's tools over MCP (with the
+rollout's bearer token) to a CLI while it runs. Nothing here imports more than the standard
+library and hevo's core at import time.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from hevo.core import AgentSession, ExitReason, PluginError, ToolResult, Usage
+from hevo.core.sandbox import SYSTEM_DIRS, Sandboxed, SandboxPolicy, base_env
 
 #: npm packages (pinned to the versions hevo is tested with) that provide each CLI
 NPM_PACKAGES = {"codex": "@openai/codex@0.172.0", "claude": "@anthropic-ai/claude-code@2.1.346"}
@@ -59,23 +63,52 @@ def api_key(env_name: str | None, cli: str) -> str | None:
     return value
 
 
-def child_env(extra: dict[str, str], drop: tuple[str, ...] = ()) -> dict[str, str]:
-    """This process's environment without the variables in ``drop`` (prefixes end in ``*``),
-    plus ``extra``."""
-    env = dict(os.environ)
-    for key in list(env):
-        for d in drop:
-            if (d.endswith("*") and key.startswith(d[:-1])) or key == d:
-                env.pop(key, None)
+def passed_env(names: list[str]) -> dict[str, str]:
+    """The host's values of the variables a spec passes on by name (a proxy, say)."""
+    return {n: os.environ[n] for n in names if n in os.environ}
+
+
+def cli_env(binary: str, extra: dict[str, str]) -> dict[str, str]:
+    """A CLI's whole environment: hevo's allowlist (:func:`hevo.core.sandbox.base_env`), the
+    folders of its binary and of ``node`` on PATH, and ``extra`` (its home, its own API key).
+    Nothing else of this process's environment reaches it."""
+    env = base_env()
+    dirs = [os.path.dirname(binary)]
+    node = shutil.which("node")
+    if node:
+        dirs.append(os.path.dirname(node))
+    env["PATH"] = os.pathsep.join(dict.fromkeys([*dirs, *env["PATH"].split(os.pathsep)]))
     env.update(extra)
     return env
+
+
+def binary_paths(binary: str) -> list[str]:
+    """Host folders a CLI needs to run inside a sandbox, beyond the system's: its npm
+    ``node_modules`` tree (Codex's native binary is a sibling package) or its folder, and the
+    prefix of the ``node`` that runs a script."""
+    out: list[str] = []
+    for path in (binary, os.path.realpath(binary), shutil.which("node") or ""):
+        if not path:
+            continue
+        real = os.path.realpath(path)
+        if any(real == s or real.startswith(s + "/") for s in SYSTEM_DIRS):
+            continue
+        parts = Path(real).parts
+        top = (Path(*parts[: len(parts) - parts[::-1].index("node_modules")])
+               if "node_modules" in parts else Path(real).parent)
+        if Path(real).name == "node":
+            top = Path(real).parent.parent
+        out.append(str(top))
+    return list(dict.fromkeys(out))
 
 
 # --------------------------------------------------------------------------- the process
 
 
 class CliProcess:
-    """A CLI started in its own session (process group) with its stdout read as JSONL.
+    """A CLI started in its own session (process group), or in a sandbox when ``policy`` is
+    given (its environment then is ``env`` and its working directory ``cwd``), with its stdout
+    read as JSONL.
 
     Every raw stdout line is appended to ``transcript`` when given; stderr goes to a file whose
     tail :meth:`stderr_tail` returns. The prompt goes in on stdin (from a file, so a long prompt
@@ -83,7 +116,8 @@ class CliProcess:
     """
 
     def __init__(self, argv: list[str], *, cwd: Path, env: dict[str, str], stdin_text: str = "",
-                 transcript: Path | None = None, stderr_path: Path | None = None) -> None:
+                 transcript: Path | None = None, stderr_path: Path | None = None,
+                 policy: SandboxPolicy | None = None) -> None:
         self.argv = argv
         self._tmp = tempfile.TemporaryDirectory(prefix="hevo-cli-")
         tmp = Path(self._tmp.name)
@@ -98,14 +132,24 @@ class CliProcess:
         self._buf = b""
         self.other_lines: list[str] = []
         self.t0 = time.monotonic()
+        self._sandbox: Sandboxed | None = None
         with stdin_file.open("rb") as fin, self.stderr_path.open("wb") as ferr:
             try:
-                self.proc = subprocess.Popen(argv, cwd=cwd, env=env, stdin=fin,
-                                             stdout=subprocess.PIPE, stderr=ferr,
-                                             start_new_session=True)
+                if policy is not None:
+                    self._sandbox = Sandboxed(
+                        argv, policy.model_copy(update={"env": env, "cwd": str(cwd)}),
+                        stdin=fin, capture=False, stdout=subprocess.PIPE, stderr=ferr)
+                    self.proc = self._sandbox.proc
+                else:
+                    self.proc = subprocess.Popen(argv, cwd=cwd, env=env, stdin=fin,
+                                                 stdout=subprocess.PIPE, stderr=ferr,
+                                                 start_new_session=True)
             except OSError as e:
                 self._tmp.cleanup()
                 raise AgentCliError(f"could not start {argv[0]}: {e}") from e
+            except BaseException:
+                self._tmp.cleanup()
+                raise
         assert self.proc.stdout is not None
         self._fd = self.proc.stdout.fileno()
         os.set_blocking(self._fd, False)
@@ -116,10 +160,12 @@ class CliProcess:
         return self.proc.pid
 
     def poll(self) -> int | None:
-        return self.proc.poll()
+        return self._sandbox.poll() if self._sandbox is not None else self.proc.poll()
 
     @property
     def returncode(self) -> int | None:
+        if self._sandbox is not None:
+            return self._sandbox.poll()
         return self.proc.returncode
 
     def read_events(self, timeout: float = 0.0) -> list[dict[str, Any]]:
@@ -168,7 +214,11 @@ class CliProcess:
         return events
 
     def kill(self, grace_s: float = 2.0) -> None:
-        """End the whole process tree: SIGTERM to the group, SIGKILL after ``grace_s``."""
+        """End the whole process tree: SIGTERM to the group, SIGKILL after ``grace_s`` (in a
+        sandbox: its whole PID namespace, at once)."""
+        if self._sandbox is not None:
+            self._sandbox.kill()
+            return
         if self.proc.poll() is None:
             with contextlib.suppress(ProcessLookupError, PermissionError):
                 os.killpg(self.proc.pid, signal.SIGTERM)
@@ -183,7 +233,9 @@ class CliProcess:
             self.proc.wait(5)
 
     def close(self) -> None:
-        if self.proc.stdout is not None:
+        if self._sandbox is not None:
+            self._sandbox.close()
+        elif self.proc.stdout is not None:
             self.proc.stdout.close()
         if self._transcript is not None:
             self._transcript.close()
@@ -252,12 +304,20 @@ DEFAULT_TASK_PROMPT = (
 )
 
 
-def run_task_cli(session: AgentSession, argv: Callable[[str], list[str]], *, env: dict[str, str],
-                 cwd: Path, prompt: str, on_event: Callable[[dict[str, Any]], None],
-                 done_grace_s: float, label: str) -> CliProcess:
-    """Serve ``session``'s tools over MCP, run the CLI ``argv(mcp_url)`` and pump its tool calls
-    on this thread until it exits, the episode ends (then ``done_grace_s`` more for its last
-    words) or the rollout's time runs out, then kill its process tree.
+#: the environment variable that carries the MCP endpoint's bearer token to a CLI
+TOKEN_ENV = "HEVO_MCP_TOKEN"
+
+
+def run_task_cli(session: AgentSession,
+                 launch: Callable[[str, str], tuple[list[str], dict[str, str]]], *, cwd: Path,
+                 prompt: str, on_event: Callable[[dict[str, Any]], None], done_grace_s: float,
+                 label: str) -> CliProcess:
+    """Serve ``session``'s tools over MCP, start the CLI (``launch(mcp_url, token)`` gives its
+    argv and environment; the token must reach it only through the environment or a private
+    file) and pump its tool calls on this thread until it exits, the episode ends (then
+    ``done_grace_s`` more for its last words) or the rollout's time runs out, then kill its
+    process tree. Requests to the endpoint without the token are refused, and noted on the
+    timeline.
 
     Returns the finished process (closed) for its exit code and stderr. The time limit ends the
     session with ``time_limit``.
@@ -274,7 +334,8 @@ def run_task_cli(session: AgentSession, argv: Callable[[str], list[str]], *, env
     bridge = ToolBridge(_DrainFirst(session, drain), name="hevo")  # type: ignore[arg-type]
     url = bridge.serve_http()
     try:
-        cli = CliProcess(argv(url), cwd=cwd, env=env, stdin_text=prompt)
+        argv, env = launch(url, bridge.token)
+        cli = CliProcess(argv, cwd=cwd, env=env, stdin_text=prompt)
         done_at: float | None = None
         while True:
             drain()
@@ -297,6 +358,11 @@ def run_task_cli(session: AgentSession, argv: Callable[[str], list[str]], *, env
             drain()
             cli.close()
         bridge.stop()
+        if bridge.refused:
+            session.note(f"the MCP endpoint refused {bridge.refused} request(s) that did not "
+                         "carry this rollout's token (another process tried to use its tools)",
+                         {"refused": bridge.refused, "requests": bridge.refused_calls})
+    assert cli is not None
     return cli
 
 

@@ -1,9 +1,13 @@
 """Task agent ``claude``: Claude Code (``claude -p``, ``stream-json``) operating the robot over MCP.
 
-Each rollout serves the harness's tools on a loopback MCP endpoint and runs ``claude -p`` with only
-that server (``--strict-mcp-config``), no built-in tools, only the harness's tools allowed, a turn
-limit, the spec's model and effort, telemetry and non-essential traffic off, and a private
-``CLAUDE_CONFIG_DIR``. The rollout's time limit holds for the whole process tree. Its
+Each rollout serves the harness's tools on a loopback MCP endpoint that takes only the rollout's
+bearer token, and runs ``claude -p`` with only that server (``--strict-mcp-config``; the token in
+its ``headers``, in a config file only this rollout can read, never on the command line), no
+built-in tools, only the harness's tools allowed, a turn limit, the spec's model and effort,
+telemetry and non-essential traffic off, and a private ``CLAUDE_CONFIG_DIR``. Its environment is
+hevo's allowlist plus its own settings and API key: no other variable of the caller's. It runs in
+the rollout's sandboxed agent process (network: the host's, for the model API). The rollout's
+time limit holds for the whole process tree. Its
 ``stream-json`` events become the timeline: each assistant message (one model response: its text
 and thinking) is a turn, a permission denial or an API error is an error, and the final ``result``
 event carries the token usage and Claude Code's own cost estimate. Tool calls are recorded by the
@@ -13,20 +17,22 @@ session as they run.
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
+import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
-from hevo.core import ExitReason, PluginConfig, TaskAgent, Usage
+from hevo.core import ExitReason, PluginConfig, PluginError, TaskAgent, Usage
 from pydantic import Field
 
 from ._cli import (
     DEFAULT_TASK_PROMPT,
     AgentCliError,
     api_key,
-    child_env,
+    binary_paths,
+    cli_env,
     clip,
     find_binary,
+    passed_env,
     private_dir,
     prompt_for,
     run_task_cli,
@@ -61,6 +67,9 @@ class ClaudeSettings(PluginConfig):
         "isolated by its private config folder instead."))
     env: dict[str, str] = Field(default_factory=dict, description=(
         "Extra environment variables for Claude Code (e.g. CLAUDE_CODE_MAX_OUTPUT_TOKENS)."))
+    pass_env: list[str] = Field(default_factory=list, description=(
+        "Names of environment variables passed on to Claude Code (e.g. HTTPS_PROXY). Nothing "
+        "else of hevo's environment reaches it but its API key."))
     extra_args: list[str] = Field(default_factory=list,
                                   description="More arguments for `claude -p`, verbatim.")
     use_cli_cost: bool = Field(True, description=(
@@ -69,9 +78,16 @@ class ClaudeSettings(PluginConfig):
         "Times Claude Code retries a failed API request (rate limits, 5xx) with backoff "
         "(CLAUDE_CODE_MAX_RETRIES)."))
 
-    def base_env(self, config_dir: Path, tool_timeout_s: float) -> dict[str, str]:
+    def key_env(self) -> dict[str, str]:
+        """Claude Code's API key (the only secret it receives) and the passed variables."""
         key = api_key(self.api_key_env, "claude")
+        return {**passed_env(self.pass_env), "ANTHROPIC_API_KEY": key or "none"}
+
+    def base_env(self, binary: str, config_dir: Path, tool_timeout_s: float,
+                 home: Path | None = None) -> dict[str, str]:
+        """The whole environment of a Claude Code run with ``config_dir`` as its config."""
         extra = {
+            **self.key_env(),
             "CLAUDE_CONFIG_DIR": str(config_dir),
             "DISABLE_TELEMETRY": "1",
             "DISABLE_AUTOUPDATER": "1",
@@ -83,12 +99,12 @@ class ClaudeSettings(PluginConfig):
             "MCP_TIMEOUT": "30000",
             "MCP_TOOL_TIMEOUT": str(int(max(60.0, tool_timeout_s) * 1000)),
             "NO_COLOR": "1",
-            "ANTHROPIC_API_KEY": key or "none",
         }
+        if home is not None:
+            extra["HOME"] = str(home)
         if self.base_url:
             extra["ANTHROPIC_BASE_URL"] = self.base_url.rstrip("/")
-        return child_env({**extra, **self.env},
-                         drop=("ANTHROPIC_*", "CLAUDE_*", "CLAUDECODE", "MCP_TIMEOUT"))
+        return cli_env(binary, {**extra, **self.env})
 
     def common_args(self) -> list[str]:
         args = ["-p", "--output-format", "stream-json", "--verbose", "--model", self.model,
@@ -241,15 +257,50 @@ class ClaudeAgent(TaskAgent):
 
     config: Config
 
+    network = "host"  # the model API
+
     def preflight(self) -> None:
         """Fail now, with the fix, if the binary or the API key is missing."""
         find_binary(self.config.binary, "claude")
         api_key(self.config.api_key_env, "claude")
 
-    def argv(self, binary: str, mcp_url: str, max_turns: int) -> list[str]:
+    def sandbox_env(self) -> dict[str, str]:
+        """The agent's process gets its key under the spec's variable name, and nothing else."""
         c = self.config
-        mcp = {"mcpServers": {"hevo": {"type": "http", "url": mcp_url}}}
-        args = [binary, *c.common_args(), "--strict-mcp-config", "--mcp-config", json.dumps(mcp),
+        out = passed_env(c.pass_env)
+        try:
+            key = api_key(c.api_key_env, "claude")
+        except PluginError:  # reported by run(), in the agent's process
+            return out
+        if c.api_key_env and key is not None:
+            out[c.api_key_env] = key
+        return out
+
+    def sandbox_paths(self) -> list[tuple[str, bool]]:
+        """The binary's folders (a missing binary is reported by :meth:`run`, in the agent's
+        process, as the rollout's ``agent_crash``) and the home folder if configured."""
+        try:
+            paths = [(p, False) for p in binary_paths(find_binary(self.config.binary, "claude"))]
+        except PluginError:
+            paths = []
+        if self.config.home_dir:
+            Path(self.config.home_dir).mkdir(parents=True, exist_ok=True)
+            paths.append((str(Path(self.config.home_dir).resolve()), True))
+        return paths
+
+    @staticmethod
+    def mcp_config(path: Path, mcp_url: str, token: str) -> Path:
+        """Write the MCP config (the endpoint and its bearer token) readable only by us."""
+        mcp = {"mcpServers": {"hevo": {"type": "http", "url": mcp_url,
+                                       "headers": {"Authorization": f"Bearer {token}"}}}}
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(fd, "w") as f:
+            json.dump(mcp, f)
+        return path
+
+    def argv(self, binary: str, mcp_config: Path, max_turns: int) -> list[str]:
+        c = self.config
+        args = [binary, *c.common_args(), "--strict-mcp-config", "--mcp-config", str(mcp_config),
                 "--tools", "", "--allowedTools", "mcp__hevo", "--max-turns", str(max_turns),
                 "--no-session-persistence"]
         if c.append_system_prompt:
@@ -264,11 +315,14 @@ class ClaudeAgent(TaskAgent):
         with private_dir(parent, "hevo-claude-") as home:
             (home / "config").mkdir()
             (home / "work").mkdir()
-            env = c.base_env(home / "config", session.time_limit_s)
+            env = c.base_env(binary, home / "config", session.time_limit_s, home=home)
             events = ClaudeEvents(session, c.use_cli_cost)
-            argv: Callable[[str], list[str]] = lambda url: self.argv(  # noqa: E731
-                binary, url, max_turns)
-            cli = run_task_cli(session, argv, env=env, cwd=home / "work",
+
+            def launch(url: str, token: str) -> tuple[list[str], dict[str, str]]:
+                cfg = self.mcp_config(home / "mcp.json", url, token)
+                return self.argv(binary, cfg, max_turns), env
+
+            cli = run_task_cli(session, launch, cwd=home / "work",
                                prompt=prompt_for(session, c.prompt_template), on_event=events,
                                done_grace_s=c.done_grace_s, label="claude")
             events.flush()

@@ -1,9 +1,12 @@
 """Task agent ``codex``: the OpenAI Codex CLI (``codex exec --json``) operating the robot over MCP.
 
-Each rollout serves the harness's tools on a loopback MCP endpoint (streamable HTTP), runs
-``codex exec`` with that server configured (its tools approved), the spec's model and reasoning
-effort, its own shell sandboxed read-only, telemetry, analytics and plugins off, and a private
-``CODEX_HOME`` so no user configuration, login or history leaks in or out. The rollout's time
+Each rollout serves the harness's tools on a loopback MCP endpoint (streamable HTTP) that takes
+only the rollout's bearer token, runs ``codex exec`` with that server configured (its tools
+approved, the token read from ``$HEVO_MCP_TOKEN``), the spec's model and reasoning effort, its
+own shell sandboxed read-only, telemetry, analytics and plugins off, and a private ``CODEX_HOME``
+so no user configuration, login or history leaks in or out. Its environment is hevo's allowlist
+plus its home, the token and its own API key: no other variable of the caller's. It runs in the
+rollout's sandboxed agent process (network: the host's, for the model API). The rollout's time
 limit holds for the whole process tree. Codex's JSONL events become the rollout's timeline:
 ``agent_message`` (with any reasoning summary before it) is a model turn, shell commands and file
 changes are notes, ``error`` / ``turn.failed`` are errors, ``turn.completed`` carries the token
@@ -14,20 +17,22 @@ When the run is cut short (time limit) the usage is read from Codex's own sessio
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
-from hevo.core import PluginConfig, TaskAgent, Usage
+from hevo.core import PluginConfig, PluginError, TaskAgent, Usage
 from pydantic import Field
 
 from ._cli import (
     DEFAULT_TASK_PROMPT,
+    TOKEN_ENV,
     AgentCliError,
     api_key,
-    child_env,
+    binary_paths,
+    cli_env,
     clip,
     find_binary,
+    passed_env,
     private_dir,
     prompt_for,
     run_task_cli,
@@ -60,6 +65,9 @@ class CodexSettings(PluginConfig):
     binary: str | None = Field(None, description=(
         "The codex executable (default: `codex` on PATH; install with "
         "`npm install -g @openai/codex@0.172.0`)."))
+    pass_env: list[str] = Field(default_factory=list, description=(
+        "Names of environment variables passed on to Codex (e.g. HTTPS_PROXY). Nothing else of "
+        "hevo's environment reaches it but its API key."))
     disable_features: list[str] = Field(
         default_factory=lambda: ["plugins"],
         description="Codex features to switch off (`--disable NAME`); plugins reach out to "
@@ -99,10 +107,19 @@ class CodexSettings(PluginConfig):
             args += ["-c", f"{k}={json.dumps(v)}"]
         return args
 
-    def env(self, home: Path) -> dict[str, str]:
-        api_key(self.api_key_env, "codex")  # a clear error now rather than a 401 later
-        return child_env({"CODEX_HOME": str(home), "NO_COLOR": "1"},
-                         drop=("CODEX_*", "OPENAI_BASE_URL"))
+    def key_env(self) -> dict[str, str]:
+        """Codex's own API key variable (the only secret it receives) and the passed ones."""
+        key = api_key(self.api_key_env, "codex")  # a clear error now rather than a 401 later
+        out = passed_env(self.pass_env)
+        if self.api_key_env and key is not None:
+            out[self.api_key_env] = key
+        return out
+
+    def env(self, binary: str, home: Path, extra: dict[str, str] | None = None
+            ) -> dict[str, str]:
+        """The whole environment of a Codex run with ``home`` as CODEX_HOME."""
+        return cli_env(binary, {**self.key_env(), "CODEX_HOME": str(home), "NO_COLOR": "1",
+                                **(extra or {})})
 
 
 class CodexEvents:
@@ -271,10 +288,32 @@ class CodexAgent(TaskAgent):
 
     config: Config
 
+    network = "host"  # the model API
+
     def preflight(self) -> None:
         """Fail now, with the fix, if the binary or the API key is missing."""
         find_binary(self.config.binary, "codex")
         api_key(self.config.api_key_env, "codex")
+
+    def sandbox_env(self) -> dict[str, str]:
+        """Its own API key, under the spec's variable (a missing key is reported by
+        :meth:`run`, in the agent's process)."""
+        try:
+            return self.config.key_env()
+        except PluginError:
+            return passed_env(self.config.pass_env)
+
+    def sandbox_paths(self) -> list[tuple[str, bool]]:
+        """The binary's folders (a missing binary is reported by :meth:`run`, in the agent's
+        process, as the rollout's ``agent_crash``) and the home folder if configured."""
+        try:
+            paths = [(p, False) for p in binary_paths(find_binary(self.config.binary, "codex"))]
+        except PluginError:
+            paths = []
+        if self.config.home_dir:
+            Path(self.config.home_dir).mkdir(parents=True, exist_ok=True)
+            paths.append((str(Path(self.config.home_dir).resolve()), True))
+        return paths
 
     def argv(self, binary: str, workdir: Path, mcp_url: str, time_limit_s: float) -> list[str]:
         c = self.config
@@ -282,6 +321,7 @@ class CodexAgent(TaskAgent):
         return [binary, "exec", "--json", "--skip-git-repo-check", "--ignore-user-config",
                 "--ignore-rules", "-C", str(workdir), "-s", c.sandbox, *c.common_args(),
                 "-c", f"{m}.url={toml_str(mcp_url)}",
+                "-c", f"{m}.bearer_token_env_var={toml_str(TOKEN_ENV)}",
                 "-c", f'{m}.default_tools_approval_mode="approve"',
                 "-c", f"{m}.required=true",
                 "-c", f"{m}.startup_timeout_sec={c.mcp_startup_timeout_s:g}",
@@ -296,11 +336,13 @@ class CodexAgent(TaskAgent):
             workdir = home / "work"
             workdir.mkdir()
             events = CodexEvents(session)
-            env = c.env(home / "codex-home")
             (home / "codex-home").mkdir()
-            argv: Callable[[str], list[str]] = lambda url: self.argv(  # noqa: E731
-                binary, workdir, url, session.time_limit_s)
-            cli = run_task_cli(session, argv, env=env, cwd=workdir,
+
+            def launch(url: str, token: str) -> tuple[list[str], dict[str, str]]:
+                env = c.env(binary, home / "codex-home", {"HOME": str(home), TOKEN_ENV: token})
+                return self.argv(binary, workdir, url, session.time_limit_s), env
+
+            cli = run_task_cli(session, launch, cwd=workdir,
                                prompt=prompt_for(session, c.prompt_template), on_event=events,
                                done_grace_s=c.done_grace_s, label="codex")
             events.flush()

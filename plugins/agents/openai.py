@@ -21,7 +21,7 @@ import urllib.error
 import urllib.request
 from typing import TYPE_CHECKING, Any, Literal
 
-from hevo.core import ExitReason, PluginConfig, TaskAgent, Usage
+from hevo.core import ExitReason, PluginConfig, PluginError, TaskAgent, Usage
 from pydantic import Field
 
 from ._cli import AgentCliError, api_key, clip, usage_of
@@ -94,18 +94,29 @@ class OpenAIAgent(TaskAgent):
 
     config: Config
 
+    network = "host"  # the model API
+
     def preflight(self) -> None:
         """Fail now, with the fix, if the API key is missing."""
         api_key(self.config.api_key_env, "openai")
+
+    def sandbox_env(self) -> dict[str, str]:
+        """The agent's process gets its own API key and nothing else of the environment."""
+        try:
+            key = api_key(self.config.api_key_env, "openai")
+        except PluginError:  # reported by run(), in the agent's process
+            return {}
+        return {self.config.api_key_env: key} if self.config.api_key_env and key else {}
 
     # ------------------------------------------------------------------ the loop
     def run(self, session: AgentSession) -> None:
         c = self.config
         key = api_key(c.api_key_env, "openai")
         rng = random.Random(session.seed)
-        tools = [{"type": "function", "function": {"name": t.name, "description": t.description,
-                                                   "parameters": t.input_schema}}
-                 for t in session.toolbox]
+        tools = [{"type": "function", "function": {"name": t["name"],
+                                                   "description": t["description"],
+                                                   "parameters": t["input_schema"]}}
+                 for t in session.tool_specs()]
         messages: list[dict[str, Any]] = [
             {"role": "system", "content": session.system_prompt},
             {"role": "user", "content": c.prompt_template.format(

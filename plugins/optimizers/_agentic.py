@@ -12,6 +12,13 @@ with the first line of the agent's final message as the subject. The gate then j
 
 Per attempt the transcript (the CLI's JSONL events), the prompt and stderr are kept under
 ``ProposalRequest.transcript_dir``; the proposal carries the token usage.
+
+The CLI runs in a sandbox (:mod:`hevo.core.sandbox`, the spec's ``sandbox:`` section): it can
+write only its workspace (``request.worktree``) and its own home (kept under the run directory
+for the session's resume), read the evidence and the rejected log, reach the network (its model
+API) and nothing of the results directory, spec, journal, cache or held-out cases; its
+environment is hevo's allowlist plus its own API key. Its whole process tree ends with the
+attempt.
 """
 
 from __future__ import annotations
@@ -30,6 +37,8 @@ from pathlib import Path
 from typing import Any, ClassVar, Literal
 
 from hevo.core import GateError, Optimizer, PluginConfig, Proposal, ProposalRequest, Usage
+from hevo.core.sandbox import SandboxPolicy, policy_from_spec
+from hevo.plugins.agents._cli import binary_paths
 from pydantic import Field
 
 TEMPLATE = Path(__file__).parent / "templates" / "optimizer.md"
@@ -84,9 +93,29 @@ class AgenticOptimizer(Optimizer):
 
     @abc.abstractmethod
     def run_cli(self, prompt: str, *, worktree: Path, evidence_dir: Path, home: Path,
-                attempt_dir: Path, resume: str | None, deadline: float) -> CliRun:
-        """Run the CLI once in ``worktree`` (its home folder ``home``), resuming session
-        ``resume`` if given; write its transcript under ``attempt_dir``."""
+                attempt_dir: Path, resume: str | None, deadline: float,
+                policy: SandboxPolicy) -> CliRun:
+        """Run the CLI once in ``worktree`` (its home folder ``home``) under ``policy`` (what
+        :meth:`sandbox_policy` gives), resuming session ``resume`` if given; write its
+        transcript under ``attempt_dir``."""
+
+    @abc.abstractmethod
+    def binary(self) -> str:
+        """The CLI's executable (raises the install hint when it is missing)."""
+
+    def sandbox_policy(self, request: ProposalRequest, home: Path,
+                       rejected_file: Path) -> SandboxPolicy:
+        """The CLI's sandbox: the workspace and its home writable, the evidence and the
+        rejected log readable, the host's network, the spec's limits. Its environment and cwd
+        are set by :meth:`run_cli`."""
+        ro = [str(request.evidence_dir.resolve()), str(rejected_file.resolve()),
+              *binary_paths(self.binary())]
+        rw = [str(request.worktree.resolve()), str(home.resolve())]
+        # the spec's sandbox section, once the campaign passes it (ProposalRequest.sandbox)
+        section = getattr(request, "sandbox", None) or {}
+        return policy_from_spec(section, ro_binds=tuple((p, p) for p in ro),
+                                rw_binds=tuple((p, p) for p in rw), network="host",
+                                wall_s=None)
 
     def preflight(self) -> None:
         """Fail now, with the fix, if the CLI or the API key is missing."""
@@ -110,14 +139,16 @@ class AgenticOptimizer(Optimizer):
         rejected_file.write_text(_rejected_markdown(request, limit=None))
         prompt = self.render(request, rejected_file)
         (attempt_dir / "prompt.md").write_text(prompt)
+        policy = self.sandbox_policy(request, home_root, rejected_file)
         deadline = time.monotonic() + c.time_limit_s
         t0 = time.monotonic()
         run = self.run_cli(prompt, worktree=request.worktree, evidence_dir=request.evidence_dir,
                            home=home_root, attempt_dir=attempt_dir, resume=resume,
-                           deadline=deadline)
+                           deadline=deadline, policy=policy)
         if run.session_id:
             state_file.write_text(json.dumps({"id": run.session_id, "round": request.round}))
         detail = {"cli": self.cli, "attempt": request.attempt, "resumed": resume,
+                  "sandbox": policy.mode,
                   "session_id": run.session_id, "exit_code": run.exit_code,
                   "wall_s": round(time.monotonic() - t0, 3), "errors": run.errors[-5:],
                   **run.detail}

@@ -1,19 +1,21 @@
 """Optimizer ``claude``: Claude Code revises the harness in the challenger's worktree.
 
-``claude -p`` (``stream-json``) runs with the worktree as its working directory, edits with its own
-tools (Read, Edit, Write, ...; edits accepted without prompting, ``--permission-mode
-acceptEdits``), reads the evidence through ``--add-dir``, has no MCP servers, telemetry and
-non-essential traffic off, and a ``CLAUDE_CONFIG_DIR`` kept under the run directory so that
-repair tries (and, with ``session: campaign``, later rounds) resume the same session
-(``--resume``). Claude Code's shell is not sandboxed: narrow ``allowed_tools`` (e.g.
-``Bash(python -m pytest *)``) or run hevo in a container where that matters. See
-:mod:`._agentic` for the instructions, the repair loop and how the commit is landed.
+``claude -p`` (``stream-json``) runs in hevo's sandbox (see :mod:`._agentic`: only the worktree and
+its home writable, the evidence readable, its API key the only secret) with the worktree as its
+working directory, edits with its own tools (Read, Edit, Write, ...; edits accepted without
+prompting, ``--permission-mode acceptEdits``), reads the evidence through ``--add-dir``, has no
+MCP servers, telemetry and non-essential traffic off, and a ``CLAUDE_CONFIG_DIR`` kept under the
+run directory so that repair tries (and, with ``session: campaign``, later rounds) resume the
+same session (``--resume``). Its shell runs in the same sandbox; narrow ``allowed_tools`` (e.g.
+``Bash(python -m pytest *)``) to narrow it further. See :mod:`._agentic` for the instructions,
+the repair loop and how the commit is landed.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
+from hevo.core.sandbox import SandboxPolicy
 from hevo.plugins.agents._cli import CliProcess, api_key, find_binary, wait_for_exit
 from hevo.plugins.agents.claude import ClaudeEvents, ClaudeSettings
 from pydantic import Field
@@ -44,6 +46,9 @@ class ClaudeOptimizer(AgenticOptimizer):
         find_binary(self.config.binary, "claude")
         api_key(self.config.api_key_env, "claude")
 
+    def binary(self) -> str:
+        return find_binary(self.config.binary, "claude")
+
     def argv(self, binary: str, evidence_dir: Path, resume: str | None) -> list[str]:
         c = self.config
         args = [binary, *c.common_args(), "--permission-mode", "acceptEdits",
@@ -58,15 +63,15 @@ class ClaudeOptimizer(AgenticOptimizer):
         return [*args, *c.extra_args]
 
     def run_cli(self, prompt: str, *, worktree: Path, evidence_dir: Path, home: Path,
-                attempt_dir: Path, resume: str | None, deadline: float) -> CliRun:
+                attempt_dir: Path, resume: str | None, deadline: float,
+                policy: SandboxPolicy) -> CliRun:
         c = self.config
-        binary = find_binary(c.binary, "claude")
-        env = c.base_env(home, 600.0)
-        env["PYTHONDONTWRITEBYTECODE"] = "1"
+        binary = self.binary()
+        env = c.base_env(binary, home, 600.0)
         events = ClaudeEvents(None, c.use_cli_cost, server=None)
         cli = CliProcess(self.argv(binary, evidence_dir, resume), cwd=worktree, env=env,
                          stdin_text=prompt, transcript=attempt_dir / "transcript.jsonl",
-                         stderr_path=attempt_dir / "stderr.txt")
+                         stderr_path=attempt_dir / "stderr.txt", policy=policy)
         try:
             finished = wait_for_exit(cli, events, deadline)
         finally:

@@ -1,10 +1,12 @@
 """The CLI optimizers (``codex``, ``claude``): instructions, the landed commit, and real rounds.
 
 The real CLIs edit the harness with their own tools (Codex's ``apply_patch`` and shell, Claude
-Code's Read / Edit / Bash) against a scripted model server on loopback. The Codex round runs in
-a whole campaign: its first proposal breaks the harness's tests, the gate rejects it, and the
-resumed session repairs it on the second try; the gate then accepts the commit. The Claude Code
-proposal first touches a protected path, is told so, and repairs it.
+Code's Read / Edit / Bash) against a scripted model server on loopback, inside hevo's sandbox.
+The Codex round runs in a whole campaign: its first proposal breaks the harness's tests, the gate
+rejects it, and the resumed session repairs it on the second try; the gate then accepts the
+commit. The Claude Code proposal first touches a protected path, is told so, and repairs it;
+its shell shows what the sandbox lets it see: its workspace, the evidence, its own API key and
+nothing else of the environment or the run directory.
 """
 
 from __future__ import annotations
@@ -20,8 +22,9 @@ from typing import Any
 import pytest
 from hevo.core import ProposalRequest, RejectedEntry
 from hevo.core.gate import check as gate_check
-from hevo.core.harness import HarnessRepo, git, init_harness
+from hevo.core.harness import HarnessRepo, Workspace, git, init_harness
 from hevo.core.plugins import reset_registry
+from hevo.core.spec import GateSection
 from hevo.plugins.optimizers._agentic import commit_message, land_commit
 from hevo.plugins.optimizers.claude import ClaudeOptimizer
 from hevo.plugins.optimizers.codex import CodexOptimizer
@@ -62,8 +65,8 @@ def champion(tmp_path: Path) -> tuple[HarnessRepo, Path, str]:
     (ev / "manifest.json").write_text(json.dumps(
         {"n": 4, "successes": 1, "signature_counts": {"never_grasped": 3}}))
     (ev / "README.md").write_text("# Evidence\n\n3 of 4 cases never grasped the block.\n")
-    wt = repo.add_worktree(run / "worktrees" / "challenger-r001", sha)
-    return repo, wt, sha
+    ws = Workspace.create(repo, sha, run / "worktrees" / "challenger-r001")
+    return repo, ws, sha
 
 
 def request(wt: Path, sha: str, **kw: Any) -> ProposalRequest:
@@ -89,7 +92,8 @@ def test_conform() -> None:
 
 
 def test_instructions_follow_the_paper(champion: Any) -> None:
-    _, wt, sha = champion
+    _, ws, sha = champion
+    wt = ws.path
     opt = CodexOptimizer()
     req = request(wt, sha, attempt=2, repair=("the harness's tests failed:\nE assert 0",))
     text = opt.render(req, wt.parent / "rejected.md")
@@ -112,21 +116,24 @@ def test_commit_message() -> None:
 
 
 def test_land_commit_makes_exactly_one_commit(champion: Any) -> None:
-    repo, wt, sha = champion
+    repo, ws, sha = champion
+    wt = ws.path
     assert land_commit(wt, sha, "nothing", "") is None
     (wt / "harness.yaml").write_text((wt / "harness.yaml").read_text() + "# a\n")
     (wt / "tests" / "__pycache__").mkdir()
     (wt / "tests" / "__pycache__" / "x.pyc").write_bytes(b"junk")
     c1 = land_commit(wt, sha, "edit", "body")
-    assert c1 and repo.parents(c1) == [sha] and repo.changed_paths(sha, c1) == ["harness.yaml"]
+    assert c1 and ws.head() == c1
+    assert repo.parents(c1) == [sha] and repo.changed_paths(sha, c1) == ["harness.yaml"]
     # the agent commits twice more itself and leaves an edit: squashed into one
     (wt / "prompt.md").write_text("new\n")
     git(wt, "commit", "-qam", "agent 1")
     (wt / "harness.yaml").write_text((wt / "harness.yaml").read_text() + "# b\n")
     c2 = land_commit(wt, sha, "squashed", "")
-    assert c2 and repo.parents(c2) == [sha] and repo.subject(c2) == "squashed"
+    assert c2 and ws.head() == c2
+    assert repo.parents(c2) == [sha] and repo.subject(c2) == "squashed"
     assert sorted(repo.changed_paths(sha, c2)) == ["harness.yaml", "prompt.md"]
-    assert not repo.is_dirty(wt)
+    assert not ws.uncommitted()
 
 
 # --------------------------------------------------------------------------- Codex, a campaign
@@ -179,6 +186,10 @@ def test_codex_round_repairs_a_failed_gate(fake_campaign: Any, tmp_path: Path,
                                     "output_per_mtok": 10.0}})
         result = camp.run()
     assert not srv.problems and not srv.exhausted
+    # Codex's shell ran in hevo's sandbox and read the evidence it was pointed to
+    outputs = [json.dumps(i) for i in srv.requests[1].body["input"]
+               if isinstance(i, dict) and "output" in str(i.get("type"))]
+    assert any("never_grasped" in o and "cases/" in o for o in outputs), outputs
     gates = camp.events("gate")
     assert [g["passed"] for g in gates] == [False, True]
     assert gates[0]["failures"] == ["tests_failed"]
@@ -206,14 +217,22 @@ def test_codex_round_repairs_a_failed_gate(fake_campaign: Any, tmp_path: Path,
 
 
 @needs_claude
-def test_claude_proposal_lands_a_commit_the_gate_accepts(champion: Any,
+def test_claude_proposal_lands_a_commit_the_gate_accepts(champion: Any, tmp_path: Path,
                                                          monkeypatch: pytest.MonkeyPatch) -> None:
-    repo, wt, sha = champion
+    repo, ws, sha = champion
+    wt = ws.path
     monkeypatch.setenv("HEVO_TEST_ANTHROPIC_KEY", "sk-ant-test")
+    monkeypatch.setenv("OPENAI_API_KEY", "sk-someone-elses-key")
+    run = wt.parents[1]
+    (run / "spec.json").write_text('{"heldout": "the cases it must never see"}')
     yaml_path, test_path = str(wt / "harness.yaml"), str(wt / "tests" / "test_tools.py")
+    sep = "echo -SEP$((40 + 2))-"  # the marker shows in the output only, not in the command
+    probe = (f"env; {sep}; id -u; cat {run}/spec.json; {sep}; ls {run}; {sep}; "
+             f"touch {run}/forged.json; {sep}; ls {request(wt, sha).evidence_dir}")
     script = [
         Turn(text="Reading.", calls=[Call("Read", {"file_path": yaml_path}),
-                                     Call("Read", {"file_path": test_path})]),
+                                     Call("Read", {"file_path": test_path}),
+                                     Call("Bash", {"command": probe, "description": "look"})]),
         # first try: also "fixes" the harness's own test, a protected path
         Turn(text="Editing.", calls=[
             Call("Edit", {"file_path": yaml_path, "old_string": "grasp_offset: 0.02",
@@ -229,24 +248,41 @@ def test_claude_proposal_lands_a_commit_the_gate_accepts(champion: Any,
                                                    "description": "run the tests"})]),
         Turn(text="Grasp at the located centre (grasp_offset 0.0)\n\nNever grasped in 3 of 4."),
     ]
+    gate_cfg, exports = GateSection(run_tests=False), tmp_path / "exports"
     with loopback_only(), MessagesServer(script) as srv:
         opt = ClaudeOptimizer(ClaudeOptimizer.Config(
             base_url=srv.base_url, api_key_env="HEVO_TEST_ANTHROPIC_KEY",
             model="claude-opus-4-7", max_retries=0))
         p1 = opt.propose(request(wt, sha))
-        g1 = gate_check(repo, sha, wt, ("tests",), run_tests=False)
+        g1 = gate_check(repo, sha, ws.head(), ("tests",), gate_cfg=gate_cfg, sandbox={},
+                        exports_root=exports)
         assert not g1.passed and g1.failures == ("protected_path",)
         p2 = opt.propose(request(wt, sha, attempt=2, repair=g1.reasons))
-        g2 = gate_check(repo, sha, wt, ("tests",))
+        head = ws.head()
+        g2 = gate_check(repo, sha, head, ("tests",), gate_cfg=GateSection(), sandbox={},
+                        exports_root=exports)
     assert not srv.problems
     assert g2.passed, g2.reasons
-    head = repo.head_of(wt)
     assert repo.parents(head) == [sha] and repo.changed_paths(sha, head) == ["harness.yaml"]
     assert repo.subject(head) == "Grasp at the located centre (grasp_offset 0.0)"
     assert p1.usage.input_tokens > 0 and p2.usage.input_tokens > 0 and p2.usage.cost_usd > 0
-    assert p2.detail["resumed"] == p1.detail["session_id"]
+    assert p2.detail["resumed"] == p1.detail["session_id"] and p1.detail["sandbox"] == "bwrap"
     assert p2.transcript == "rounds/r001/optimizer/attempt-2/transcript.jsonl"
-    assert p1.detail["tool_uses"] == ["Read", "Read", "Edit", "Edit"]
+    assert p1.detail["tool_uses"] == ["Read", "Read", "Bash", "Edit", "Edit"]
     repair_req = srv.requests[3]
     assert "touches protected path" in json.dumps(repair_req.body)
     assert len(repair_req.body["messages"]) > 3, "the session was not resumed"
+    # what the shell saw, as the model was told it
+    results = [json.dumps(b.get("content")) for m in srv.requests[1].body["messages"]
+               if isinstance(m.get("content"), list) for b in m["content"]
+               if b.get("type") == "tool_result"]
+    seen = next(r for r in results if "-SEP42-" in r).replace("\\n", "\n")
+    env_part, uid_spec, listing, _, evidence = seen.split("-SEP42-")[:5]
+    assert "ANTHROPIC_API_KEY=sk-ant-test" in env_part
+    assert "sk-someone-elses-key" not in seen and "HEVO_TEST_ANTHROPIC_KEY" not in env_part
+    uid = uid_spec.strip().split()[0].strip('"')
+    assert uid.isdigit() and uid != "0", uid_spec  # not root: a uid of the sandbox's own
+    assert "the cases it must never see" not in seen and "No such file" in uid_spec
+    assert "journal.jsonl" not in listing
+    assert not (run / "forged.json").exists()
+    assert "README.md" in evidence and "manifest.json" in evidence
