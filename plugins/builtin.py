@@ -10,9 +10,9 @@ from hevo.core import hookimpl
 
 @hookimpl
 def hevo_register_selectors() -> list[type[Any]]:
-    from .selectors import ChampionChallenger, PairedTest, Unconditional
+    from .selectors import ChampionChallenger, PairedTest, Sequential, Unconditional
 
-    return [Unconditional, ChampionChallenger, PairedTest]
+    return [Unconditional, ChampionChallenger, PairedTest, Sequential]
 
 
 @hookimpl

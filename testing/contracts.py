@@ -294,7 +294,9 @@ class SelectorContract:
     """Conformance tests for a :class:`~hevo.core.Selector`.
 
     Subclass it (``class TestMySelector(SelectorContract)``) and define a ``selector`` fixture
-    returning a configured instance. Class attributes tune the random checks.
+    returning a configured instance. Class attributes tune the random checks. A selector
+    written for the first contract (``decide(champion, challenger)`` without ``context``) runs
+    the checks that apply to it; the loop never stops such a selector early.
     """
 
     #: evaluation sizes (B) the random checks draw from; settled() is checked exhaustively
@@ -320,48 +322,121 @@ class SelectorContract:
                         [rng.random() < q for _ in range(b)]))
         return [x for x in out if x[0]]
 
+    @staticmethod
+    def _decide(selector: Selector, champion: Evaluation, challenger: Evaluation) -> Decision:
+        from hevo.core.selection import call_decide
+
+        return call_decide(selector, champion, challenger, None)
+
     def test_check_plugin(self, selector: Selector) -> None:
         check_plugin(type(selector))
         assert isinstance(selector, Selector)
 
     def test_decide_returns_decision_with_reason(self, selector: Selector) -> None:
         for champ, chall in self._pairs()[:40]:
-            d = selector.decide(make_evaluation(champ, commit="a" * 40),
-                                make_evaluation(chall, commit="b" * 40))
+            d = self._decide(selector, make_evaluation(champ, commit="a" * 40),
+                             make_evaluation(chall, commit="b" * 40))
             assert isinstance(d, Decision), f"decide returned {type(d).__name__}, not Decision"
             assert isinstance(d.promote, bool)
             assert d.reason.strip(), "a Decision needs a reason: the journal and status show it"
             assert all(isinstance(v, float | int) for v in d.statistic.values())
+            assert d.request == 0, ("decide asked for more cases without a context that "
+                                    "allows them")
             json.dumps(d.model_dump(mode="json"))
 
     def test_requires_the_same_cases(self, selector: Selector) -> None:
         champ = make_evaluation([True, False, True], commit="a" * 40)
         other = [Case(task="t", seed=s) for s in (0, 1, 9)]
         with pytest.raises(ValueError):
-            selector.decide(champ, make_evaluation([True, True, True], commit="b" * 40,
-                                                   cases=other))
+            self._decide(selector, champ, make_evaluation([True, True, True], commit="b" * 40,
+                                                          cases=other))
         with pytest.raises(ValueError):
-            selector.decide(champ, make_evaluation([True, True], commit="b" * 40))
+            self._decide(selector, champ, make_evaluation([True, True], commit="b" * 40))
 
-    def test_case_order_does_not_matter(self, selector: Selector) -> None:
+    def test_arrival_order_does_not_matter(self, selector: Selector) -> None:
+        """Rollouts finish in any order: with the same plan, the verdict is the same."""
         for champ, chall in self._pairs()[:40]:
             cases = [Case(task="t", seed=i) for i in range(len(champ))]
             a = make_evaluation(champ, commit="a" * 40, cases=cases)
             b = make_evaluation(chall, commit="b" * 40, cases=cases)
-            rev = make_evaluation(chall[::-1], commit="b" * 40, cases=cases[::-1])
-            assert selector.decide(a, b).promote == selector.decide(a, rev).promote
+            rev = Evaluation(harness_commit=b.harness_commit, case_set=b.case_set,
+                             rollouts=b.rollouts[::-1], planned=tuple(cases))
+            assert self._decide(selector, a, b).promote == self._decide(selector, a, rev).promote
 
     def test_deterministic(self, selector: Selector) -> None:
         twin = type(selector)(selector.config)
         for champ, chall in self._pairs()[:40]:
             a, b = make_evaluation(champ, commit="a" * 40), make_evaluation(chall, commit="b" * 40)
-            first = selector.decide(a, b)
-            assert selector.decide(a, b) == first, "decide gave two answers on the same input"
-            assert twin.decide(a, b) == first, "a second instance with the same config disagrees"
+            first = self._decide(selector, a, b)
+            assert self._decide(selector, a, b) == first, "decide gave two answers on the same input"
+            assert self._decide(twin, a, b) == first, ("a second instance with the same config "
+                                                       "disagrees")
+
+    def test_order_is_a_permutation(self, selector: Selector) -> None:
+        from hevo.core.selection import is_legacy
+
+        if is_legacy(selector):
+            pytest.skip("a selector of the first contract keeps the cases' order")
+        for champ, _ in self._pairs()[:20]:
+            cases = [Case(task=f"t{i % 2}", seed=i) for i in range(len(champ))]
+            a = make_evaluation(champ, commit="a" * 40, cases=cases)
+            got = selector.order(a, cases, None)
+            assert sorted(c.key for c in got) == sorted(c.key for c in cases)
+            assert selector.order(a, cases, None) == got, "order() must be deterministic"
+        blk = selector.block(None)
+        assert blk is None or (isinstance(blk, int) and blk >= 1)
+
+    def test_context_with_no_extra_cases_changes_nothing(self, selector: Selector) -> None:
+        """A context that allows no extra cases gives the verdict decide gives without one."""
+        from hevo.core import SelectorContext
+        from hevo.core.selection import call_decide, is_legacy
+
+        if is_legacy(selector):
+            pytest.skip("a selector of the first contract takes no context")
+        for champ, chall in self._pairs()[:40]:
+            a, b = make_evaluation(champ, commit="a" * 40), make_evaluation(chall, commit="b" * 40)
+            ctx = SelectorContext(round=1, rounds=3, base_cases=len(champ))
+            with_ctx = call_decide(selector, a, b, ctx)
+            assert with_ctx.request == 0
+            assert with_ctx.promote == self._decide(selector, a, b).promote
+
+    def test_requests_stay_within_the_bound(self, selector: Selector) -> None:
+        """With extra cases allowed, a request is at most what is left, and is no verdict."""
+        from hevo.core import SelectorContext
+        from hevo.core.selection import call_decide, is_legacy
+
+        if is_legacy(selector):
+            pytest.skip("a selector of the first contract cannot ask for cases")
+        for champ, chall in self._pairs()[:40]:
+            a, b = make_evaluation(champ, commit="a" * 40), make_evaluation(chall, commit="b" * 40)
+            ctx = SelectorContext(round=1, rounds=3, base_cases=len(champ), extra_cases_max=5)
+            d = call_decide(selector, a, b, ctx)
+            assert 0 <= d.request <= ctx.extra_cases_left
+            assert not (d.request and d.promote), "a request for more cases is not a promotion"
+
+    def test_infrastructure_errors_are_not_outcomes(self, selector: Selector) -> None:
+        """An evaluation with a rollout that ended in infra_error is not decided."""
+        from hevo.core import Undecidable
+        from hevo.core.selection import is_legacy
+
+        if is_legacy(selector):
+            pytest.skip("a selector of the first contract predates infra-error handling; the "
+                        "loop refuses to call it on such evaluations")
+        cases = [Case(task="t", seed=i) for i in range(3)]
+        champ = make_evaluation([True, False, True], commit="a" * 40, cases=cases)
+        broken = Rollout(case=cases[1], harness_commit="b" * 40, agent="contract", success=False,
+                         exit_reason=ExitReason.infra_error, error="worker died")
+        chall = Evaluation(harness_commit="b" * 40, case_set="train", planned=tuple(cases),
+                           rollouts=(_rollout(cases[0], True, "b" * 40), broken,
+                                     _rollout(cases[2], True, "b" * 40)))
+        with pytest.raises(Undecidable):
+            self._decide(selector, champ, chall)
 
     def test_settled_never_contradicts_decide(self, selector: Selector) -> None:
-        """When settled() says the verdict is known, every completion of the remaining cases
-        must get that verdict from decide()."""
+        """When settled() says the verdict is known, decide() on what ran gives it, and every
+        completion of the remaining cases gets that verdict from decide() too."""
+        from hevo.core.selection import call_settled
+
         rng = random.Random(self.seed + 1)
         for champ, chall in self._pairs():
             b = len(champ)
@@ -371,22 +446,25 @@ class SelectorContract:
             rng.shuffle(order)  # rollouts finish in any order
             for k in range(b + 1):
                 done = order[:k]
-                partial = make_evaluation([chall[i] for i in done], commit="b" * 40,
-                                          cases=[cases[i] for i in done])
-                if not selector.settled(champion, partial, b - k):
+                partial = Evaluation(
+                    harness_commit="b" * 40, case_set="train", planned=tuple(cases),
+                    rollouts=tuple(_rollout(cases[i], chall[i], "b" * 40) for i in done))
+                if not call_settled(selector, champion, partial, None):
                     continue
+                verdict = self._decide(selector, champion, partial).promote
                 left = order[k:]
                 verdicts = set()
                 for bits in range(2 ** len(left)):
                     full = list(chall)
                     for j, i in enumerate(left):
                         full[i] = bool(bits >> j & 1)
-                    verdicts.add(selector.decide(
-                        champion, make_evaluation(full, commit="b" * 40, cases=cases)).promote)
-                assert len(verdicts) == 1, (
+                    verdicts.add(self._decide(
+                        selector, champion,
+                        make_evaluation(full, commit="b" * 40, cases=cases)).promote)
+                assert verdicts == {verdict}, (
                     f"settled() was True after {k}/{b} challenger rollouts (champion {champ}, "
-                    f"challenger so far {[chall[i] for i in done]}), but completions of the "
-                    "remaining cases get different verdicts from decide()")
+                    f"challenger so far {[chall[i] for i in done]}), decide() on what ran said "
+                    f"{verdict}, but completions of the remaining cases get {verdicts}")
 
 
 # --------------------------------------------------------------------------- simulator

@@ -1,5 +1,8 @@
-"""Builtin selectors: ``unconditional``, ``champion_challenger`` and ``paired_test``."""
+"""Builtin selectors: ``unconditional``, ``champion_challenger``, ``paired_test`` and
+``sequential``."""
 
 from ._rules import ChampionChallenger, PairedTest, Unconditional, paired_counts, sign_test_p
+from ._sequential import Sequential
 
-__all__ = ["ChampionChallenger", "PairedTest", "Unconditional", "paired_counts", "sign_test_p"]
+__all__ = ["ChampionChallenger", "PairedTest", "Sequential", "Unconditional", "paired_counts",
+           "sign_test_p"]
