@@ -145,6 +145,26 @@ def backproject(frame: Frame, mask: np.ndarray | None = None) -> tuple[np.ndarra
     return world, frame.rgb[v, u]
 
 
+def voxel_downsample(xyz: np.ndarray, rgb: np.ndarray, voxel: float
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """One point per cube of side ``voxel`` (the first of each, in input order): the same
+    points for the same input."""
+    import numpy as np
+
+    if len(xyz) == 0 or voxel <= 0:
+        return xyz, rgb
+    k = np.floor(np.asarray(xyz, dtype=np.float64) / voxel).astype(np.int64)
+    k -= k.min(axis=0)
+    span = k.max(axis=0) + 1
+    if float(span[0]) * float(span[1]) * float(span[2]) < 2.0**62:
+        flat = (k[:, 0] * span[1] + k[:, 1]) * span[2] + k[:, 2]
+        _, first = np.unique(flat, return_index=True)
+    else:  # a cloud too wide for one integer key
+        _, first = np.unique(k, axis=0, return_index=True)
+    first.sort()
+    return xyz[first], rgb[first]
+
+
 def gripper_segments(pose: Pose, gap: float) -> np.ndarray:
     """(S, 2, 3) world-frame line segments outlining a Panda hand at ``pose`` with the fingers
     ``gap`` metres apart."""

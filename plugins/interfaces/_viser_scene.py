@@ -238,6 +238,9 @@ class Stage:
         self._target: Pose | None = None
         self._handles: dict[str, Any] = {}
         self.status: Any = None
+        #: bumped whenever a static node (grid, axes, cloud) changes: the agent's page then
+        #: draws its cached static layer again
+        self.static_version = 0
         server.scene.configure_environment_map(hdri=None)  # the HDR map costs seconds per page
         server.scene.configure_default_lights(enabled=True, cast_shadow=False)
 
@@ -249,6 +252,7 @@ class Stage:
 
         s = self.server.scene
         s.reset()
+        self.static_version += 1
         self._handles.clear()
         self._target = None
         lo, hi = workspace
@@ -309,6 +313,7 @@ class Stage:
 
     # ------------------------------------------------------------------ updates
     def set_cloud(self, xyz: np.ndarray, rgb: np.ndarray) -> None:
+        self.static_version += 1
         self.server.scene.add_point_cloud("/cloud", xyz, rgb, point_size=self.point_size,
                                           point_shape="square", precision="float32",
                                           point_shading="flat")
@@ -360,14 +365,6 @@ class Stage:
                     label.text = text
                     label.position = foot
         self._target = pose
-
-    def tick(self, n: int) -> None:
-        """Move an invisible node: a scene change, so the page renders new frames."""
-        s = self.server.scene
-        h = s.get_handle_by_name("/hevo_tick")
-        if h is None:
-            h = s.add_frame("/hevo_tick", show_axes=False)
-        h.position = (0.0, 0.0, -50.0 - (n % 1000) * 1e-3)
 
     def set_robot(self, pose: Pose, opening: float) -> None:
         self._place("/robot", pose, opening * geo.MAX_FINGER_GAP)

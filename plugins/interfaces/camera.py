@@ -48,6 +48,7 @@ class CameraControls(Controls):
         self._shots = 0
         self._epoch = 0  # bumped on every control step: invalidates cached perception frames
         self._cache: dict[str, tuple[int, Frame]] = {}
+        self._fused: tuple[int, np.ndarray, np.ndarray] | None = None
         self._closed = False
 
     # ------------------------------------------------------------------ views
@@ -56,10 +57,13 @@ class CameraControls(Controls):
         return list(self._cfg.views)
 
     def screenshot(self, view: str | None = None, width: int | None = None,
-                   height: int | None = None) -> Image:
+                   height: int | None = None, format: str | None = None) -> Image:
+        """A rendered view with the target drawn in. ``format`` (``png`` or ``jpeg``) overrides
+        the interface's ``image_format`` for this picture."""
         import numpy as np
 
         cfg = self._cfg
+        fmt = _image_format(format, cfg.image_format)
         view = cfg.default_view if view is None else view
         if view not in cfg.views:
             raise ValueError(f"unknown view {view!r}; views: {', '.join(cfg.views)}")
@@ -70,12 +74,12 @@ class CameraControls(Controls):
         frame = self._scene.render(view, w, h, depth=False)
         img = np.ascontiguousarray(frame.rgb).copy()
         self._draw(img, frame)
-        data = geo.encode(img, cfg.image_format, cfg.jpeg_quality)
+        data = geo.encode(img, fmt, cfg.jpeg_quality)
         self._shots += 1
-        ext = "png" if cfg.image_format == "png" else "jpg"
+        ext = "png" if fmt == "png" else "jpg"
         if cfg.keep_frames > 0:
             self._frames.append((f"{self._shots:04d}_{view}.{ext}", data))
-        return Image(data=data, format=cfg.image_format, label=view)
+        return Image(data=data, format=fmt, label=view)
 
     def _draw(self, img: np.ndarray, frame: Frame) -> None:
         cfg = self._cfg
@@ -235,20 +239,33 @@ class CameraControls(Controls):
     def objects(self) -> list[str]:
         return list(self._scene.info.objects)
 
-    def _frame(self, view: str) -> Frame:
+    @property
+    def epoch(self) -> int:
+        """Control steps taken so far: perception of an older epoch is out of date."""
+        return self._epoch
+
+    def _frame(self, view: str, segmentation: bool = False) -> Frame:
+        """The perception render of ``view`` for this epoch: colour and depth, plus
+        segmentation when asked (a second render on most simulators, so only object_points
+        pays for it)."""
         hit = self._cache.get(view)
-        if hit is not None and hit[0] == self._epoch:
+        if hit is not None and hit[0] == self._epoch and (
+                not segmentation or hit[1].segmentation is not None):
             return hit[1]
         frame = self._scene.render(view, self._cfg.cloud_width, self._cfg.cloud_height,
-                                   depth=True)
+                                   depth=True, segmentation=segmentation)
         self._cache[view] = (self._epoch, frame)
         return frame
 
-    def point_cloud(self, max_points: int = 20000) -> tuple[np.ndarray, np.ndarray]:
+    def fused_cloud(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every point of this epoch's depth renders inside the workspace (grown by
+        ``cloud_margin_m``): (N, 3) float32 xyz metres, (N, 3) uint8 rgb, in view order then
+        pixel order. Rendered once per epoch and cached."""
         import numpy as np
 
-        if max_points < 1:
-            raise ValueError(f"max_points must be at least 1, got {max_points}")
+        if self._fused is not None and self._fused[0] == self._epoch:
+            return self._fused[1], self._fused[2]
+        epoch = self._epoch
         lo, hi = self._scene.workspace()
         m = self._cfg.cloud_margin_m
         lo_a = np.asarray(lo) - m
@@ -262,9 +279,17 @@ class CameraControls(Controls):
             keep = np.all((xyz >= lo_a) & (xyz <= hi_a), axis=1)
             xyz_parts.append(xyz[keep])
             rgb_parts.append(rgb[keep])
-        xyz_all = np.concatenate(xyz_parts) if xyz_parts else np.zeros((0, 3))
-        rgb_all = np.concatenate(rgb_parts) if rgb_parts else np.zeros((0, 3), np.uint8)
-        return _subsample(xyz_all, rgb_all, max_points)
+        xyz_all = (np.concatenate(xyz_parts) if xyz_parts else np.zeros((0, 3))).astype(np.float32)
+        rgb_all = np.ascontiguousarray(
+            np.concatenate(rgb_parts) if rgb_parts else np.zeros((0, 3), np.uint8), np.uint8)
+        self._fused = (epoch, xyz_all, rgb_all)
+        return xyz_all, rgb_all
+
+    def point_cloud(self, max_points: int = 20000) -> tuple[np.ndarray, np.ndarray]:
+        if isinstance(max_points, bool) or int(max_points) != max_points or max_points < 1:
+            raise ValueError(f"max_points must be a whole number of at least 1, got {max_points}")
+        xyz, rgb = self.fused_cloud()
+        return _subsample(xyz, rgb, int(max_points))
 
     def object_points(self, name: str) -> np.ndarray:
         import numpy as np
@@ -274,7 +299,7 @@ class CameraControls(Controls):
             raise ValueError(f"unknown object {name!r}; objects: {', '.join(objects)}")
         parts = []
         for view in self._cfg.cloud_views:
-            frame = self._frame(view)
+            frame = self._frame(view, segmentation=True)
             if frame.depth is None or frame.segmentation is None:
                 continue
             ids = [i for i, n in frame.labels.items() if n == name]
@@ -289,7 +314,20 @@ class CameraControls(Controls):
 
     def close(self) -> None:
         self._cache.clear()
+        self._fused = None
         self._closed = True
+
+
+def _image_format(asked: str | None, default: str) -> str:
+    """The encoding of one picture: ``png`` or ``jpeg`` (``jpg`` too), else the default."""
+    if asked is None or asked == "":
+        return default
+    fmt = str(asked).lower()
+    if fmt == "jpg":
+        fmt = "jpeg"
+    if fmt not in ("png", "jpeg"):
+        raise ValueError(f"image format {asked!r} is not png or jpeg")
+    return fmt
 
 
 def _subsample(xyz: np.ndarray, rgb: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:

@@ -11,12 +11,22 @@ The primitives are the ``camera`` interface's: target pose, gripper, execute wit
 feedback and perception come from :class:`~hevo.plugins.interfaces.camera.CameraControls`, so a
 harness switches interface in the spec and nothing else. Only the pictures differ.
 
-Per worker process: one viser server per interface instance and one Chromium per process (see
-``_browser``), both reused across rollouts; ``close()`` (when the worker ends) stops them. The
-agent's page hides viser's panels and notices; its picture is taken after the page acknowledges
-the scene update (a token written into the page after the update, then ``ack_frames`` animation
-frames), never after a fixed sleep. A crashed page or browser is replaced and the screenshot
-taken again; the rollout goes on.
+Per worker process: one viser server per interface instance, reused across rollouts; the
+browser is the host's (see ``_browser``): every worker of the machine opens its page in one
+shared Chromium (``browser: shared``, the default), started on demand and ended when the last
+worker leaves. ``close()`` (when the worker ends) stops the server and leaves the browser.
+
+The agent's page hides viser's panels and notices and draws only when a picture is taken (one
+frame per picture, none between them); the point cloud and grid are drawn once per camera and
+cloud, so a picture after a target move redraws only the grippers, gizmo and labels over them.
+Its picture is taken after the page acknowledges the scene update (a token written into the page
+after the update), never after a fixed sleep. A crashed page or browser is replaced and the
+screenshot taken again; if that fails too the tool call gets an error, never a hang.
+
+After an ``execute`` the point cloud's depth renders run at once (on the calling thread: a
+simulator's GL context belongs to it) and the rest, fusing the cloud, sending it to the GUI and
+drawing the new static layer, runs on a thread of its own while the agent reads the result
+(``cloud_prefetch``); the next screenshot waits for it if it has not finished.
 
 Live view: the same server serves any number of viewers (``live_url``); with ``HEVO_LIVE_DIR``
 set (``hevo run --live``, ``hevo try``) the URL is announced through :mod:`hevo.core.live`.
@@ -30,6 +40,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import os
 import socket
 import sys
 import threading
@@ -44,7 +55,7 @@ from pydantic import Field, model_validator
 
 from . import _browser
 from . import _viser_scene as vs
-from .camera import CameraControls, CameraInterface
+from .camera import CameraControls, CameraInterface, _image_format, _subsample
 
 if TYPE_CHECKING:
     import numpy as np
@@ -58,6 +69,9 @@ HIDE_PANELS_CSS = ("body * { visibility: hidden !important; } "
 _CLIENT_TOKEN = "hevo-client-{}."
 _CLIENT_RE = r"hevo-client-(\d+)\."
 _ACK_TOKEN = "hevo-ack-{}."
+#: The GUI nodes that change only with the cloud or the rollout: drawn once per camera into the
+#: page's cached static layer (the rest is drawn over it for every picture).
+STATIC_NODES = ("/grid", "/axes", "/cloud", "/WorldAxes")
 
 
 class _WatchedScene(Scene):
@@ -116,17 +130,21 @@ class ViserControls(Controls):
         # the camera interface's events become ours (the runner sets our listener)
         self._cam.listener = lambda kind, data: self.report(kind, data)
         self._closed_cmd = False
-        self._presets = vs.presets(scene.workspace(), self._cfg.fov_deg)
+        self._workspace = scene.workspace()
+        self._presets = vs.presets(self._workspace, self._cfg.fov_deg)
         self._frames: deque[tuple[str, bytes]] = deque(maxlen=max(1, self._cfg.keep_frames))
         self._shots = 0
         self.timings: list[dict[str, float]] = []  # one entry per screenshot (benchmarks)
         self.last_camera: vs.CameraPose | None = None
+        self._last_size = (self._cfg.width, self._cfg.height)
         self._dirty = {"cloud", "target", "robot"}
         self._version = 0  # bumped by every change of the world or the target
         self._last_shot: tuple[Any, bytes] | None = None
         self._last_live = 0.0
         self._last_live_cloud = 0.0
         self._ended = False
+        self._prefetch: threading.Thread | None = None
+        self.prefetch_errors: list[str] = []  # what a background refresh could not do (tests)
 
     # ------------------------------------------------------------------ views
     def views(self) -> list[str]:
@@ -149,31 +167,36 @@ class ViserControls(Controls):
                          f"{vs.FREE_HELP}")
 
     def screenshot(self, view: str | None = None, width: int | None = None,
-                   height: int | None = None) -> Image:
+                   height: int | None = None, format: str | None = None) -> Image:
+        """The GUI seen from ``view``, as the agent's page draws it. ``format`` (``png`` or
+        ``jpeg``) overrides the interface's ``image_format`` for this picture."""
         cfg = self._cfg
         view = cfg.default_view if view is None else view
+        fmt = _image_format(format, cfg.image_format)
         cam = self.camera_for(view)
         w = cfg.width if width is None else int(width)
         h = cfg.height if height is None else int(height)
         if not (cfg.min_size <= w <= cfg.max_size and cfg.min_size <= h <= cfg.max_size):
             raise ValueError(f"screenshot size {w}x{h} is outside {cfg.min_size}.."
                              f"{cfg.max_size}")
-        key = (self._version, cam, w, h)
+        self._join_prefetch()
+        key = (self._version, cam, w, h, fmt)
         if self._last_shot is not None and self._last_shot[0] == key:
             # nothing moved since the last picture from this camera: it is this picture
             data, timing = self._last_shot[1], {"total_ms": 0.0, "ack_ms": 0.0, "seen_ms": 0.0,
                                                 "capture_ms": 0.0, "cached": 1.0}
         else:
-            data, timing = self._iface._capture(self, cam, w, h)
+            data, timing = self._iface._capture(self, cam, w, h, fmt)
             self._last_shot = (key, data)
         self.timings.append(timing)
         self.last_camera = cam
+        self._last_size = (w, h)
         self._shots += 1
-        ext = "png" if cfg.image_format == "png" else "jpg"
+        ext = "png" if fmt == "png" else "jpg"
         if cfg.keep_frames > 0:
             name = "free" if view.startswith("free:") else view
             self._frames.append((f"{self._shots:04d}_{name}.{ext}", data))
-        return Image(data=data, format=cfg.image_format, label=view)
+        return Image(data=data, format=fmt, label=view)
 
     def frames(self) -> list[tuple[str, bytes]]:
         return list(self._frames) if self._cfg.keep_frames > 0 else []
@@ -183,7 +206,22 @@ class ViserControls(Controls):
         self._dirty.update(what)
         self._version += 1
         if self._iface._watched():
-            self._sync()
+            with self._iface._lock:
+                self._sync()
+
+    def gui_cloud(self, fused: tuple[np.ndarray, np.ndarray] | None = None
+                  ) -> tuple[np.ndarray, np.ndarray]:
+        """The cloud the GUI draws: the fused depth renders (``fused``, or this epoch's), one
+        point per cube of side ``cloud_voxel_m`` (points closer than that are drawn over each
+        other anyway), at most ``points`` of them."""
+        from . import _geometry as geo
+
+        xyz, rgb = self._cam.fused_cloud() if fused is None else fused
+        voxel = self._cfg.point_size if self._cfg.cloud_voxel_m is None else \
+            self._cfg.cloud_voxel_m
+        if voxel > 0:
+            xyz, rgb = geo.voxel_downsample(xyz, rgb, voxel)
+        return _subsample(xyz, rgb, self._cfg.points)
 
     def _sync(self) -> None:
         """Push what changed since the last push to the GUI (called before a screenshot, and
@@ -194,8 +232,7 @@ class ViserControls(Controls):
         assert stage is not None
         dirty, self._dirty = self._dirty, set()
         if "cloud" in dirty:
-            xyz, rgb = self._cam.point_cloud(self._cfg.points)
-            stage.set_cloud(xyz, rgb)
+            stage.set_cloud(*self.gui_cloud())
         if "target" in dirty:
             stage.set_target(self._cam.target(), self._closed_cmd)
         if "robot" in dirty:
@@ -224,6 +261,52 @@ class ViserControls(Controls):
     def _authoritative_target(self) -> Pose | None:
         return None if self._ended else self._cam.target()
 
+    # ------------------------------------------------------------------ off the critical path
+    def _start_prefetch(self) -> None:
+        """After an execute: render the cloud's frames now (this thread owns the simulator's
+        GL context), then fuse them, send them to the GUI and draw the static layer from the
+        last camera on a thread of its own, while the agent reads the execute's result."""
+        if self._ended or not self._cfg.cloud_prefetch or self._iface._closed:
+            return
+        self._join_prefetch()
+        try:
+            fused = self._cam.fused_cloud()  # the renders: the only part that needs the world
+        except Exception as e:
+            self.prefetch_errors.append(f"{type(e).__name__}: {e}")
+            return
+        try:
+            cam = self.last_camera or self.camera_for(self._cfg.default_view)
+        except Exception as e:
+            self.prefetch_errors.append(f"{type(e).__name__}: {e}")
+            return
+        t = threading.Thread(target=self._prefetch_main, args=(self._cam.epoch, fused, cam),
+                             name="hevo-viser-prefetch", daemon=True)
+        self._prefetch = t
+        t.start()
+
+    def _prefetch_main(self, epoch: int, fused: tuple[np.ndarray, np.ndarray],
+                       cam: vs.CameraPose) -> None:
+        """Never calls the simulator: the fused cloud and the camera come from the caller."""
+        try:
+            cloud = self.gui_cloud(fused)  # numpy only
+            with self._iface._lock:
+                if self._ended or self._cam.epoch != epoch:
+                    return
+                stage = self._iface._stage
+                assert stage is not None
+                if "cloud" in self._dirty:
+                    stage.set_cloud(*cloud)
+                    self._dirty.discard("cloud")
+                self._iface._prepare(self, cam, *self._last_size)
+        except Exception as e:  # the next screenshot does it again, and reports
+            self.prefetch_errors.append(f"{type(e).__name__}: {e}")
+
+    def _join_prefetch(self) -> None:
+        t = self._prefetch
+        if t is not None:
+            t.join(self._cfg.ack_timeout_s + 30)
+            self._prefetch = None
+
     # ------------------------------------------------------------------ primitives
     def target(self) -> Pose:
         return self._cam.target()
@@ -245,6 +328,7 @@ class ViserControls(Controls):
         finally:
             # the point cloud is refreshed after every execution
             self._touch("cloud", "robot", "target")
+            self._start_prefetch()
 
     def robot_pose(self) -> Pose:
         return self._cam.robot_pose()
@@ -253,6 +337,10 @@ class ViserControls(Controls):
         return self._cam.objects()
 
     def point_cloud(self, max_points: int = 20000) -> tuple[np.ndarray, np.ndarray]:
+        """The scene's fused point cloud as the GUI's cloud is built from it (the same depth
+        renders of ``control.cloud_views``, shared with the GUI, so asking costs no render when
+        a picture was taken since the last execute): (N, 3) float32 xyz in metres, world frame,
+        and (N, 3) uint8 rgb, at most ``max_points`` (a fixed subsample)."""
         return self._cam.point_cloud(max_points)
 
     def object_points(self, name: str) -> np.ndarray:
@@ -260,6 +348,7 @@ class ViserControls(Controls):
 
     def close(self) -> None:
         if not self._ended:
+            self._join_prefetch()
             self._ended = True
             self._cam.close()
             self._iface._rollout_ended(self)
@@ -304,6 +393,19 @@ class ViserInterface(Interface):
                         "interface keep working.")
         points: int = Field(default=50000, ge=100, le=2_000_000,
                             description="Most points of the GUI's point cloud.")
+        cloud_voxel_m: float | None = Field(
+            default=None, ge=0.0, le=0.1,
+            description="The GUI's cloud keeps one point per cube of this side (metres); None: "
+                        "point_size, since points closer than a point's side are drawn over "
+                        "each other anyway; 0: every point up to `points`. Software WebGL pays "
+                        "per point (about 3 us each here, whatever their size), so the three "
+                        "depth cameras' overlap costs time and shows nothing.")
+        cloud_prefetch: bool = Field(
+            default=True,
+            description="After an execute, render the cloud's depth frames at once, then fuse "
+                        "them, send them to the GUI and draw the new cloud layer on a thread "
+                        "of its own while the agent reads the result; the next screenshot "
+                        "waits for it if it has not finished.")
         point_size: float = Field(
             default=0.005, gt=0.0, le=0.1,
             description="Side of a drawn point, metres. Software WebGL pays for every pixel "
@@ -324,16 +426,22 @@ class ViserInterface(Interface):
             description="Most recent screenshots kept as evidence for frames(); 0 keeps none.")
         capture: Literal["canvas", "page", "get_render"] = Field(
             default="canvas",
-            description="canvas: once the page acknowledges the update, the pixels of the frame "
-                        "it drew are read from the WebGL canvas in the page (fastest); page: a "
-                        "compositor screenshot of the viewport after the acknowledgement; "
-                        "get_render: viser renders the canvas on request (slowest).")
+            description="canvas: once the page acknowledges the update it draws one frame on "
+                        "demand and its pixels are read from the WebGL canvas in the page "
+                        "(fastest); page: the same frame, then a compositor screenshot of the "
+                        "viewport; get_render: viser renders the canvas on request (slowest; "
+                        "the page then runs viser's own render loop).")
+        layers: bool = Field(
+            default=True,
+            description="canvas and page capture: draw the static nodes (grid, axes, cloud) "
+                        "once per camera, size and cloud into a cached buffer, and for every "
+                        "other picture only the grippers, gizmo and labels over it (the same "
+                        "pixels as a full draw).")
         ack_frames: int = Field(
             default=1, ge=1, le=10,
-            description="Animation frames waited after the page has committed the update (its "
-                        "token is in the DOM) before the picture is taken. The first draws the "
-                        "committed update (viser's own get_render captures at that frame); more "
-                        "are a margin, each costing a frame.")
+            description="page capture: animation frames waited after the page has drawn the "
+                        "update before the compositor screenshot (unused by canvas capture, "
+                        "which reads the frame it drew).")
         ack_timeout_s: float = Field(
             default=30.0, gt=0.0, le=300.0,
             description="A page that does not acknowledge within this is treated as crashed.")
@@ -370,6 +478,20 @@ class ViserInterface(Interface):
             description="While someone watches, the point cloud is also refreshed this often "
                         "during execute (0: only after each execute). Each refresh renders the "
                         "depth cameras, which slows the simulation.")
+        browser: Literal["shared", "process"] = Field(
+            default="shared",
+            description="shared: the host's browser service, one Chromium (or a small pool) "
+                        "for every worker of the machine, a page per rollout, started on demand "
+                        "and ended with its last worker; process: a Chromium of this worker's "
+                        "own (about 1.2 GB each).")
+        pages_per_browser: int = Field(
+            default=8, ge=1, le=256,
+            description="shared browser: pages (rollouts) one Chromium serves before the "
+                        "service starts another.")
+        max_browsers: int = Field(
+            default=4, ge=1, le=64,
+            description="shared browser: most Chromiums the host's service runs; past "
+                        "max_browsers * pages_per_browser pages they are shared further.")
         chromium: str = Field(default=_browser.CHROMIUM,
                               description="The Chromium executable (Debian's package).")
         browser_args: tuple[str, ...] = Field(
@@ -492,11 +614,15 @@ class ViserInterface(Interface):
                 self._page = None
             cfg = self.config
             if self._browser is None:
-                self._browser = _browser.acquire(cfg.chromium, tuple(cfg.browser_args))
+                self._browser = _browser.acquire(
+                    cfg.chromium, tuple(cfg.browser_args), cfg.browser,
+                    pages_per_browser=cfg.pages_per_browser, max_browsers=cfg.max_browsers)
             t0 = time.monotonic()
+            on_demand = cfg.capture != "get_render"
             scripts = (() if cfg.antialias else (_browser.NO_ANTIALIAS,)) + \
                 (() if cfg.idle_redraw else (_browser.NO_HEARTBEAT,)) + \
-                ((_browser.APPLY_ON_ARRIVAL,) if cfg.apply_on_arrival else ())
+                ((_browser.APPLY_ON_ARRIVAL,) if cfg.apply_on_arrival or on_demand else ()) + \
+                ((_browser.AGENT_PAGE,) if on_demand else ())
             page = self._browser.new_page(cfg.width, cfg.height, scripts)
             try:
                 page.goto(f"http://127.0.0.1:{self.port}/?fixedDpr=1")
@@ -515,10 +641,29 @@ class ViserInterface(Interface):
                 self.first_page_s = time.monotonic() - t0
             return page, agent
 
-    def _capture(self, controls: ViserControls, cam: vs.CameraPose, width: int, height: int
-                 ) -> tuple[bytes, dict[str, float]]:
-        """Bring the GUI up to date, point the agent's camera, wait for the page to draw the
-        update, take the picture. Called by :meth:`ViserControls.screenshot`."""
+    def _token(self) -> str:
+        """Write a fresh token into the agent's page (after every update sent so far); returns
+        the pattern that matches it."""
+        self._ack += 1
+        token = _ACK_TOKEN.format(self._ack)
+        self._ack_html.content = f'<span style="display:none">{token}</span>'
+        return token.replace(".", r"\.")
+
+    def _draw(self, page: _browser.AgentPage, fmt: str, encode: bool
+              ) -> tuple[bytes, dict[str, Any]]:
+        cfg = self.config
+        assert self._stage is not None
+        return page.draw(self._token(), cfg.ack_timeout_s, fmt=fmt, quality=cfg.jpeg_quality,
+                         layered=cfg.layers, static_version=self._stage.static_version,
+                         static_names=STATIC_NODES, encode=encode)
+
+    def _capture(self, controls: ViserControls, cam: vs.CameraPose, width: int, height: int,
+                 fmt: str) -> tuple[bytes, dict[str, float]]:
+        """Bring the GUI up to date, point the agent's camera, wait for the page to commit the
+        update, draw one frame and take the picture. Called by
+        :meth:`ViserControls.screenshot`. A crashed page or browser is replaced (the scene
+        pushed again) up to ``restart_tries`` times; then it raises, and the tool call gets an
+        error."""
         cfg = self.config
         last: Exception | None = None
         t0 = time.monotonic()
@@ -533,39 +678,31 @@ class ViserInterface(Interface):
                     if client is None:
                         raise _browser.BrowserCrashed("the agent's page disconnected")
                     _point(client, cam)
+                    t_ack = time.monotonic()
                     if cfg.capture == "get_render":
-                        data, ack = self._get_render(client, width, height)
+                        data, ack = self._get_render(client, width, height, fmt)
                     elif cfg.capture == "canvas":
-                        self._ack += 1
-                        assert self._stage is not None
-                        self._stage.tick(self._ack)
-                        token = _ACK_TOKEN.format(self._ack)
-                        self._ack_html.content = f'<span style="display:none">{token}</span>'
-                        t_ack = time.monotonic()
-                        data, got = page.wait_and_capture(token.replace(".", r"\."),
-                                                          cfg.ack_frames, cfg.ack_timeout_s,
-                                                          cfg.image_format, cfg.jpeg_quality)
+                        data, got = self._draw(page, fmt, encode=True)
                         ack = {"ack_ms": (time.monotonic() - t_ack) * 1000,
-                               "seen_ms": got["seen_ms"], "capture_ms": got["capture_ms"]}
+                               "seen_ms": got["seen_ms"], "frame_ms": got["frame_ms"],
+                               "capture_ms": got["capture_ms"],
+                               "static_draws": float(got["stats"]["static"])}
                     else:
-                        self._ack += 1
-                        # a scene change asks viser for frames (its render loop is on demand),
-                        # then the token, which arrives after it, marks the update as drawn
-                        assert self._stage is not None
-                        self._stage.tick(self._ack)
-                        token = _ACK_TOKEN.format(self._ack)
-                        self._ack_html.content = f'<span style="display:none">{token}</span>'
-                        t_ack = time.monotonic()
-                        got = page.wait_for_text(token.replace(".", r"\."), cfg.ack_frames,
-                                                 cfg.ack_timeout_s)
+                        _, got = self._draw(page, fmt, encode=False)
+                        if cfg.ack_frames > 1:  # the compositor's own frames, as a margin
+                            page.evaluate("(n) => new Promise((r) => { let i = 0; const f = () "
+                                          "=> (++i >= n ? r() : window.__hevo.raf(f)); "
+                                          "window.__hevo.raf(f); })", cfg.ack_frames - 1,
+                                          cfg.ack_timeout_s)
                         t_shot = time.monotonic()
-                        data = page.screenshot(cfg.image_format, cfg.jpeg_quality)
+                        data = page.screenshot(fmt, cfg.jpeg_quality)
                         ack = {"ack_ms": (t_shot - t_ack) * 1000, "seen_ms": got["seen_ms"],
+                               "frame_ms": got["frame_ms"],
                                "capture_ms": (time.monotonic() - t_shot) * 1000}
                     total = (time.monotonic() - t0) * 1000
                     return data, {"total_ms": total, "page_ms": (t_page - t0) * 1000,
                                   "attempt": attempt, **ack}
-            except _browser.BrowserCrashed as e:
+            except (_browser.BrowserCrashed, _browser.BrowserError) as e:
                 last = e
                 self.restarts += 1
                 with self._lock:
@@ -577,7 +714,23 @@ class ViserInterface(Interface):
         raise RuntimeError(f"screenshot failed: the browser crashed {cfg.restart_tries + 1} "
                            f"times ({last})")
 
-    def _get_render(self, client: Any, width: int, height: int
+    def _prepare(self, controls: ViserControls, cam: vs.CameraPose, width: int, height: int
+                 ) -> None:
+        """Draw (without reading) what a picture from ``cam`` needs, so that the next one
+        only redraws what moves: the prefetch after an execute calls this, holding the lock.
+        Does nothing without a live page (the next screenshot opens one)."""
+        page = self._page
+        if (self.config.capture == "get_render" or page is None or not page.alive
+                or self._agent_id is None):
+            return
+        client = self._server.get_clients().get(self._agent_id)
+        if client is None:
+            return
+        page.set_size(width, height)
+        _point(client, cam)
+        self._draw(page, "png", encode=False)
+
+    def _get_render(self, client: Any, width: int, height: int, fmt: str
                     ) -> tuple[bytes, dict[str, float]]:
         import numpy as np
 
@@ -593,7 +746,7 @@ class ViserInterface(Interface):
         if arr.shape[-1] == 4:  # transparent background -> white, as the page shows it
             a = arr[..., 3:4].astype(np.float32) / 255.0
             rgb = (rgb * a + 255.0 * (1.0 - a)).astype(np.uint8)
-        data = geo.encode(rgb, self.config.image_format, self.config.jpeg_quality)
+        data = geo.encode(rgb, fmt, self.config.jpeg_quality)
         ms = (time.monotonic() - t) * 1000
         return data, {"ack_ms": ms, "seen_ms": ms, "capture_ms": 0.0}
 
@@ -672,9 +825,19 @@ class ViserInterface(Interface):
         return self._page
 
     def memory_bytes(self) -> dict[str, int]:
-        """Resident memory of this process and of its browser's processes."""
-        return {"process": _browser.process_rss_bytes(),
-                "browser": self._browser.rss_bytes() if self._browser is not None else 0}
+        """Memory by PSS (``/proc/PID/smaps_rollup``: private pages plus a share of shared
+        ones): this process and the browser's processes. For a shared browser ``browser`` is
+        the host's whole service (its Playwright, its Chromiums) and ``browser_pages`` the pages
+        it serves, so a rollout's share is ``browser / browser_pages``."""
+        br = self._browser
+        out = {"process": _browser.pss_bytes(os.getpid()), "browser": 0, "browser_pages": 1}
+        if br is None:
+            return out
+        out["browser"] = sum(_browser.pss_bytes(p) for p in br.pids())
+        if br.mode == "shared" and br.service is not None:
+            with contextlib.suppress(Exception):
+                out["browser_pages"] = max(1, int(br.service.status().get("pages", 1)))
+        return out
 
 
 #: A built interface waits this long before it starts its server and browser: one that is

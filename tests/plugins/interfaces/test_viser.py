@@ -59,6 +59,15 @@ def iface() -> Any:
     assert _browser.shared() is None, "the last interface must close the browser"
 
 
+def _alive(pid: int) -> bool:
+    """The process exists and is not a zombie (this container's init reaps no orphans)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
 def decode(data: bytes) -> np.ndarray:
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     assert img is not None, "not a picture"
@@ -326,9 +335,10 @@ def test_a_crashed_browser_is_restarted_and_the_rollout_goes_on(iface: ViserInte
         pid = br.main_pid()
         assert pid is not None
         os.kill(pid, signal.SIGKILL)  # Chromium's browser process, which this test started
-        deadline = time.monotonic() + 10
-        while br.connected and time.monotonic() < deadline:
+        deadline = time.monotonic() + 30
+        while _alive(pid) and time.monotonic() < deadline:
             time.sleep(0.05)
+        assert not _alive(pid)
         p = c.robot_pose()
         c.set_target(Pose((p.pos[0], p.pos[1] + 0.05, p.pos[2]), p.quat))
         img = decode(c.screenshot("oblique").data)
