@@ -129,7 +129,7 @@ class Campaign:
         else:
             atomic_write(spec_file, json.dumps(resolved, indent=2))
         h = self.spec.harness
-        if not h.repo.exists():
+        if not h.repo.exists() or (h.repo.is_dir() and not any(h.repo.iterdir())):
             assert h.init_from is not None  # the spec validator guarantees it
             init_harness(h.repo, h.init_from)
         self.repo = HarnessRepo(h.repo, self.spec.name)
@@ -494,6 +494,9 @@ class Campaign:
                         head = ws.head()
                     except HarnessError as e:
                         head, p_err = champion, p_err or f"the workspace is unusable: {e}"
+                    if head != champion:  # a ref at once: imported objects are never pruned
+                        self.repo.set_ref(self.repo.ref("attempts", f"r{t:03d}-a{attempts}"),
+                                          head)
                     self.journal.append("proposal", round=t, attempt=attempts,
                                         commit=head if head != champion else None,
                                         message=p_msg[:4000], usage=p_usage.model_dump(),
@@ -507,9 +510,6 @@ class Campaign:
                         self._timing["gate_s"] += result.wall_s
                     commit = head if head != champion else None
                     subj = self.repo.subject(commit) if commit else ""
-                    if commit:
-                        self.repo.set_ref(self.repo.ref("attempts", f"r{t:03d}-a{attempts}"),
-                                          commit)
                     self.journal.append("gate", round=t, attempt=attempts, commit=commit,
                                         passed=result.passed, failures=list(result.failures),
                                         reasons=list(result.reasons), summary=subj,

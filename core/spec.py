@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import copy
+import hashlib
+import json
 import re
 from pathlib import Path
-from typing import Any, Literal
+from types import UnionType
+from typing import Any, Literal, Union, get_args, get_origin
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -281,8 +285,167 @@ def _nested_model(model: type[BaseModel], loc: tuple[Any, ...]) -> type[BaseMode
     return cur if isinstance(cur, type) and issubclass(cur, BaseModel) else None
 
 
-def load_spec(path: Path, registry: Any | None = None) -> CampaignSpec:
-    """Read, validate and resolve a campaign spec. Raises :class:`SpecError` listing every problem."""
+#: characters a value may show in a readable identity suffix (anything else: a hash is added)
+_OV_PLAIN = re.compile(r"[A-Za-z0-9_.]+")
+#: overrides that name the campaign's identity themselves: never part of the suffix
+_OV_IDENTITY = ("name", "results_dir")
+
+
+def apply_overrides(raw: dict[str, Any], sets: list[str]) -> tuple[dict[str, Any], str]:
+    """Apply ``--set KEY.PATH=VALUE`` overrides to a raw spec; return it and its identity suffix.
+
+    Called by :func:`load_spec` (``hevo run``/``validate --set``) and by the sweep. Each value is
+    parsed as YAML (``5``, ``0.35``, ``true``, ``unconditional``, ``[lift, stack]``,
+    ``{type: mutate}``); a mapping replaces the whole section. Key paths are checked against the
+    spec's sections (an unknown key is an error naming the closest one); inside a plugin section
+    any key is accepted here and checked against the plugin's own ``Config`` by the validation
+    that follows. The pseudo-key ``B=N`` keeps the first N training cases, seed-major (seed 0 of
+    every task, then seed 1, ...; an explicit ``cases`` list in its own order).
+
+    The overrides change the campaign's identity: unless they set ``name`` or ``results_dir``
+    themselves, both get the suffix ``--<override>--<override>...`` (``B20``, ``key.path-value``;
+    a value that is not plain letters, digits, ``_`` and ``.`` shows by its key alone and the
+    suffix ends in a hash of all overrides; a name over 64 characters becomes ``<name>--<hash>``,
+    as does a results_dir suffix over 120), so two variants never share a run directory or
+    harness refs.
+
+    Raises:
+        SpecError: one line per problem, naming the field.
+    """
+    out = copy.deepcopy(raw)
+    values: dict[str, Any] = {}
+    problems: list[str] = []
+    for item in sets:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            problems.append(f"--set {item!r}: not KEY.PATH=VALUE; fix: e.g. --set rounds=10 or "
+                            "--set selector.type=unconditional")
+            continue
+        if key in values:
+            problems.append(f"{key}: set twice; fix: give each key once")
+            continue
+        try:
+            values[key] = yaml.safe_load(text) if text.strip() else None
+        except yaml.YAMLError as e:
+            problems.append(f"{key}: {text!r} is not a YAML value ({str(e).splitlines()[0]}); "
+                            "fix: quote it, e.g. --set 'name=\"my run\"'")
+    for key in sorted(values):
+        if key == "B":
+            continue
+        err = _ov_check_path(key.split("."))
+        if err is None:
+            err = _ov_put(out, key.split("."), values[key])
+        if err:
+            problems.append(err)
+    if "B" in values and not problems:
+        err, train = _ov_first_cases(out.get("train"), values["B"])
+        if err:
+            problems.append(err)
+        else:
+            out["train"] = train
+    if problems:
+        raise SpecError(problems)
+
+    named = {k: v for k, v in values.items() if k not in _OV_IDENTITY}
+    parts: list[str] = []
+    lossy = False
+    for key in sorted(named, key=lambda k: (k != "B", k)):
+        v = named[key]
+        text = v if isinstance(v, str) and yaml.safe_load(v) == v else json.dumps(
+            v, sort_keys=True, separators=(",", ":"), default=str)
+        if key == "B":
+            parts.append(f"B{text}")
+        elif _OV_PLAIN.fullmatch(text):
+            parts.append(f"{key}-{text}")
+        else:
+            parts.append(key)
+            lossy = True
+    canon = json.dumps(named, sort_keys=True, separators=(",", ":"), default=str)
+    digest = hashlib.sha256(canon.encode()).hexdigest()
+    suffix = "--".join(parts + ([digest[:8]] if lossy else []))
+    if not suffix:
+        return out, ""
+    if "name" not in values and isinstance(out.get("name"), str):
+        name = f"{out['name']}--{suffix}"
+        if len(name) > 64:
+            name = f"{out['name'][:52]}--{digest[:10]}"
+        out["name"] = name
+    if "results_dir" not in values and isinstance(out.get("results_dir"), str | Path):
+        rd = Path(out["results_dir"])
+        tail = suffix if len(suffix) <= 120 else digest[:10]
+        out["results_dir"] = str(rd.with_name(f"{rd.name}--{tail}"))
+    return out, suffix
+
+
+def _ov_check_path(parts: list[str]) -> str | None:
+    """None if ``parts`` names a settable place in a spec, else the problem (closest key)."""
+    ann: Any = CampaignSpec
+    for i, p in enumerate(parts):
+        where = ".".join(parts[: i + 1])
+        members = get_args(ann) if get_origin(ann) in (Union, UnionType) else (ann,)
+        models = [a for a in members if isinstance(a, type) and not get_args(a)
+                  and issubclass(a, BaseModel)]
+        dicts = [a for a in members if a is dict or get_origin(a) is dict]
+        field = next((m.model_fields[p] for m in models if p in m.model_fields), None)
+        if field is not None:
+            ann = field.annotation
+            continue
+        if any(m.model_config.get("extra") == "allow" for m in models):
+            return None  # a plugin section: its plugin's Config checks the key
+        if dicts:
+            ann = get_args(dicts[0])[1] if get_args(dicts[0]) else Any
+            continue
+        if models:
+            allowed = sorted({k for m in models for k in m.model_fields})
+            extra = " (or B, the number of training cases)" if i == 0 else ""
+            return (f"{where}: no such key; fix: {suggest(p, allowed)}Allowed here: "
+                    f"{', '.join(allowed)}{extra}")
+        parent = ".".join(parts[:i]) or "(top level)"
+        return f"{where}: {parent} is a value, not a section; fix: set it whole, {parent}=..."
+    return None
+
+
+def _ov_put(raw: dict[str, Any], parts: list[str], value: Any) -> str | None:
+    cur = raw
+    for i, p in enumerate(parts[:-1]):
+        nxt = cur.get(p)
+        if nxt is None:
+            nxt = cur[p] = {}
+        if not isinstance(nxt, dict):
+            where = ".".join(parts[: i + 1])
+            return (f"{'.'.join(parts)}: {where} is {json.dumps(nxt, default=str)} in the spec, "
+                    f"not a mapping; fix: set it whole, --set '{where}={{...}}'")
+        cur = nxt
+    cur[parts[-1]] = value
+    return None
+
+
+def _ov_first_cases(train: Any, n: Any) -> tuple[str | None, dict[str, Any]]:
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        return f"B: expected a whole number >= 1, not {n!r}; fix: e.g. --set B=20", {}
+    try:
+        cs = CasesSection.model_validate(train)
+    except ValidationError as e:
+        return (f"B: the spec's train section is not valid ({e.errors()[0]['msg']}); fix: "
+                "repair train: first"), {}
+    cases = list(cs.to_caseset("train").cases)
+    if cs.cases is None:  # tasks x seeds: seed-major, so any B spreads over the tasks
+        nseeds = len(cases) // max(1, len(cs.tasks or []))
+        cases = [cases[t * nseeds + s] for s in range(nseeds) for t in range(len(cs.tasks or []))]
+    if n > len(cases):
+        return (f"B: {n} is more than the spec's {len(cases)} training cases; fix: lower it, or "
+                "give more train.seeds"), {}
+    return None, {"cases": [c.key for c in cases[:n]]}
+
+
+def load_spec(path: Path, registry: Any | None = None,
+              overrides: list[str] | None = None) -> CampaignSpec:
+    """Read, validate and resolve a campaign spec. Raises :class:`SpecError` listing every problem.
+
+    ``overrides`` (``KEY.PATH=VALUE``, as ``hevo run --set``) are applied by
+    :func:`apply_overrides` before validation, and rename the campaign and its results_dir.
+    """
     from .plugins import KIND_LABEL
     from .plugins import registry as default_registry
 
@@ -296,6 +459,12 @@ def load_spec(path: Path, registry: Any | None = None) -> CampaignSpec:
         raise SpecError([f"(file): not valid YAML: {e}"], src) from e
     if not isinstance(raw, dict):
         raise SpecError(["(top level): a spec is a mapping of keys (name:, harness:, ...)"], src)
+    if overrides:
+        src = f"{path} with " + " ".join(f"--set {o}" for o in overrides)
+        try:
+            raw, _ = apply_overrides(raw, list(overrides))
+        except SpecError as e:
+            raise SpecError(e.problems, src) from None
 
     problems: list[str] = []
     try:
@@ -399,22 +568,21 @@ def load_spec(path: Path, registry: Any | None = None) -> CampaignSpec:
 
 
 def _check_manifest_at(repo: Path, ref: str) -> list[str]:
-    """The base harness's manifest must be valid before any rollout runs."""
+    """The base harness's manifest must be valid before any rollout runs: read from the commit's
+    exported tree (as every rollout reads it), never from the user's checkout."""
     import tempfile
 
     from .errors import HarnessError
-    from .harness import git, load_manifest
+    from .harness import export_tree, git, load_manifest
 
+    sha = git(repo, "rev-parse", "--verify", "--quiet", f"{ref}^{{commit}}", check=False)
+    if not sha:
+        return [f"harness.ref: {ref!r} is not a commit of {repo}; fix: name a branch, tag or "
+                "commit of the harness repository"]
     with tempfile.TemporaryDirectory(prefix="hevo-manifest-") as tmp:
-        # export the tree at ref without touching the user's checkout
-        archive = Path(tmp) / "tree.tar"
-        git(repo, "archive", "--format=tar", "-o", str(archive), ref)
-        import tarfile
-
-        with tarfile.open(archive) as tf:
-            tf.extractall(tmp, filter="data")
         try:
-            load_manifest(Path(tmp))
+            exported = export_tree(repo, sha.strip(), Path(tmp))
+            load_manifest(exported.path)
         except HarnessError as e:
             msg = str(e).replace(tmp, f"{repo}@{ref}")
             return [f"harness.ref: the harness at {ref!r} is not valid: {msg}; fix: repair "

@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import os
 import struct
-import subprocess
 import time
 import zlib
 from collections.abc import Sequence
@@ -389,11 +388,7 @@ class FakeOptimizer(Optimizer):
 
 
 def _git(cwd: Path, *args: str) -> str:
-    from hevo.core.harness import GIT_ENV
+    from hevo.core import git
 
-    out = subprocess.run(["git", "-C", str(cwd), *args], capture_output=True, text=True,
-                         env={**os.environ, **GIT_ENV})
-    if out.returncode:
-        raise RuntimeError(out.stderr)
-    return out.stdout
+    return git(cwd, *args) + "\n"
 

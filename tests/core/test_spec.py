@@ -48,7 +48,7 @@ CORPUS: list[tuple[str, dict[str, Any], list[str]]] = [
      ["rounds: Input should be greater than or equal to 0; fix: raise it"]),
     ("rounds_type",
      {"rounds": "many"},
-     ["rounds: Input should be a valid integer", "fix: use a whole number"]),
+     ["rounds: expected a whole number, not 'many'", "fix: use a whole number"]),
     ("missing_rounds",
      {"rounds": None},
      ["rounds: Field required; fix: add it"]),
