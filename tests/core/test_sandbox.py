@@ -472,3 +472,37 @@ def test_nested_gives_children_their_own_namespaces(tmp_path: Path) -> None:
     assert child[:3] == ["child", "1", str(SANDBOX_UID)], res.output
     assert child[-1] == "refused"
     assert "exit 0" in res.output
+
+
+# --------------------------------------------------------------------------- inside Ray
+
+
+@needs_bwrap
+@pytest.mark.slow
+def test_runs_inside_a_ray_task() -> None:
+    ray = pytest.importorskip("ray")
+    started_here = not ray.is_initialized()
+    if started_here:
+        ray.init(address="local", num_cpus=1, object_store_memory=80 * 2**20,
+                 include_dashboard=False, log_to_driver=False, logging_level="WARNING")
+    try:
+        @ray.remote
+        def step() -> tuple[int, str, str]:
+            import os as _os
+
+            from hevo.core.sandbox import SandboxPolicy, base_env, run
+
+            names = sorted(base_env())
+            code = ("import hevo.core.tools, os; "
+                    f"print(os.getuid(), os.getcwd(), sorted(os.environ) == {names!r})")
+            res = run([sys.executable, "-c", code], SandboxPolicy(env=base_env()))
+            return res.returncode, res.output, _os.getcwd()
+
+        rc, out, worker_cwd = ray.get(step.remote(), timeout=600)
+    finally:
+        if started_here:
+            ray.shutdown()
+    assert rc == 0, out
+    uid, cwd, env_ok = out.split()
+    assert cwd == "/" and env_ok == "True" and worker_cwd != "/"
+    assert uid != "0" or os.geteuid() != 0
