@@ -38,6 +38,111 @@ from importlib.resources import files
 from pathlib import Path
 from typing import Any
 
+#: what the GPU machine lacks (Python 3.12 there; numpy, absl-py, etils, pyyaml, rich, pluggy,
+#: numba, scipy, h5py and opencv are on its image)
+WHEELS = ("mujoco==3.9.0", "mujoco-warp==3.9.0", "warp-lang==1.13.0", "pydantic==2.14.4",
+          "pydantic-core==2.50.5", "annotated-types==0.8.0", "typing-inspection==0.4.5",
+          "glfw", "pyopengl", "termcolor")  # termcolor: robosuite imports it, the image lacks it
+#: one call carries at most 64 MiB; parts stay well under it with the repository beside them
+PART_BYTES = 56 * 1024 * 1024
+
+
+def pack(out: Path, python: str = "3.12") -> dict[str, Any]:
+    """Prepare, where pip and robosuite work, everything the GPU machine needs: wheels, task
+    bundles, a trimmed robosuite (the code and only the assets the three tasks load), all in
+    one archive cut into parts ``out/p1``, ``out/p2``, ... that travel one call each."""
+    import hashlib
+    import subprocess
+    import tarfile
+
+    stage = out / "stage"
+    shutil.rmtree(out, ignore_errors=True)
+    (stage / "wheels").mkdir(parents=True)
+    subprocess.run([sys.executable, "-m", "pip", "download", "-q", "--no-deps",
+                    "--only-binary=:all:", "--python-version", python, "--implementation", "cp",
+                    *[a for p in ("manylinux_2_28_x86_64", "manylinux_2_27_x86_64",
+                                  "manylinux_2_17_x86_64", "manylinux2014_x86_64")
+                      for a in ("--platform", p)],
+                    "-d", str(stage / "wheels"), *WHEELS], check=True)
+    from hevo.plugins.simulators.mjwarp import main as export_main
+
+    export_main(["export", "--out", str(stage / "bundles")])
+    import robosuite
+    from hevo.plugins.simulators._mjwarp_bundle import ENV_NAMES, _make_env, robosuite_xml
+
+    root = Path(robosuite.__file__).parent
+    used: set[Path] = set()
+    for task in ENV_NAMES:
+        env = _make_env(task, 0)
+        import re
+
+        for f in re.findall(r'file="([^"]+)"', robosuite_xml(env)):
+            used.add(Path(f).resolve())
+        env.close()
+    assets = root / "models" / "assets"
+    with tarfile.open(stage / "robosuite.tar.xz", "w:xz") as tar:
+        for p in sorted(root.rglob("*")):
+            if p.is_dir() or "__pycache__" in p.parts:
+                continue
+            rel = p.relative_to(root.parent)
+            if assets in p.parents and p.suffix != ".xml" and p.resolve() not in used:
+                continue
+            tar.add(p, arcname=str(rel))
+    with tarfile.open(out / "all.tar", "w") as tar:  # the wheels are compressed already
+        tar.add(stage, arcname="mjw")
+    shutil.rmtree(stage)
+    blob = (out / "all.tar").read_bytes()
+    parts = []
+    for i in range(0, len(blob), PART_BYTES):
+        d = out / f"p{len(parts) + 1}"
+        d.mkdir()
+        (d / f"part{len(parts) + 1:02d}").write_bytes(blob[i:i + PART_BYTES])
+        parts.append(d.name)
+    (out / "all.tar").unlink()
+    manifest = {"sha256": hashlib.sha256(blob).hexdigest(), "bytes": len(blob), "parts": parts}
+    for d in parts:
+        (out / d / "MANIFEST.json").write_text(json.dumps(manifest))
+    return manifest
+
+
+def unpack(stage: Path, site: Path | None) -> None:
+    """On the GPU machine: join the parts gathered in ``stage``, check them, install the wheels,
+    hevo itself and the trimmed robosuite, and leave the bundles in ``stage/mjw/bundles``.
+
+    Installs into this interpreter's own site-packages unless ``site`` is given: the harness and
+    agent hosts start with a clean environment (no PYTHONPATH), so the rollout sections need hevo
+    importable without it; with ``site`` (and PYTHONPATH) only ``physics`` and ``agreement`` run.
+    Uses nothing but the standard library and pip."""
+    import hashlib
+    import site as site_mod
+    import subprocess
+    import tarfile
+
+    manifest = json.loads((stage / "MANIFEST.json").read_text())
+    parts = sorted(stage.glob("part*"))
+    if len(parts) != len(manifest["parts"]):
+        raise SystemExit(f"stage {stage} has {len(parts)} of {len(manifest['parts'])} parts: "
+                         "carry the missing ones (the machine went cold between calls?)")
+    blob = b"".join(p.read_bytes() for p in parts)
+    if hashlib.sha256(blob).hexdigest() != manifest["sha256"]:
+        raise SystemExit("the joined parts do not match their checksum")
+    (stage / "all.tar").write_bytes(blob)
+    with tarfile.open(stage / "all.tar") as tar:
+        tar.extractall(stage, filter="data")
+    target = site or Path(site_mod.getsitepackages()[0])
+    target.mkdir(parents=True, exist_ok=True)
+    with tarfile.open(stage / "mjw" / "robosuite.tar.xz") as tar:
+        tar.extractall(target, filter="data")
+    pip = [sys.executable, "-m", "pip", "install", "-q", "--no-index", "--no-deps",
+           "--no-compile", "--no-cache-dir"]
+    if site is not None:
+        pip += ["--target", str(site)]
+    subprocess.run([*pip, *map(str, sorted((stage / "mjw" / "wheels").glob("*.whl")))],
+                   check=True)
+    repo = Path(__file__).resolve().parent.parent
+    subprocess.run([*pip, "--no-build-isolation", str(repo)], check=True)
+    print(f"installed into {target}; bundles in {stage / 'mjw' / 'bundles'}")
+
 
 def _device_info() -> dict[str, Any]:
     info: dict[str, Any] = {"cpu_count": os.cpu_count(), "python": platform.python_version(),
@@ -105,6 +210,13 @@ def bench_physics(bundles: Path, sizes: list[int], steps: int, device: str) -> l
         from hevo.plugins.simulators._mjwarp_detect import success
 
         lifted = success("lift", b.meta, batch.layout, batch.object_classes, batch.obs)
+        # the device alone: every world steps, no per-world Python (the stepper is idle)
+        hold = {w: (np.zeros(6), 1.0) for w in slots}
+        k = max(5, steps // 4)
+        t0 = time.perf_counter()
+        for _ in range(k):
+            batch._do_step(hold)
+        dev_dt = time.perf_counter() - t0
         out.append({
             "worlds": n, "device": batch.device, "control_steps": csteps,
             "world_steps_per_s": round(n * steps / dt, 1),
@@ -113,6 +225,8 @@ def bench_physics(bundles: Path, sizes: list[int], steps: int, device: str) -> l
             "full_batches": round(n * steps / max(csteps, 1) / n, 3),
             "build_s": round(build_s, 2), "first_step_s": round(first_s, 2),
             "cuda_graph": batch._graph is not None,
+            "device_only_world_steps_per_s": round(n * k / dev_dt, 1),
+            "device_only_ms_per_control_step": round(1000 * dev_dt / k, 3),
             "lifted_after": int(np.sum(lifted)) if steps >= 130 else None,
         })
         batch.close()
@@ -216,7 +330,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--skip", nargs="*", default=[],
                     choices=["physics", "rollouts_mjwarp", "rollouts_robosuite", "agreement"])
     ap.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+    ap.add_argument("--pack", type=Path, help="prepare the GPU machine's parts here and exit")
+    ap.add_argument("--unpack", type=Path, help="join and install the parts gathered here")
+    ap.add_argument("--site", type=Path, default=None,
+                    help="where --unpack installs (default: this interpreter's site-packages)")
     args = ap.parse_args(argv)
+    if args.pack:
+        print(json.dumps(pack(args.pack), indent=1))
+        return 0
+    if args.unpack:
+        unpack(args.unpack, args.site)
+        return 0
 
     if args.export:
         from hevo.plugins.simulators.mjwarp import main as export_main

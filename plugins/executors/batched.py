@@ -25,11 +25,13 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import queue
 import signal
 import threading
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
+from concurrent.futures import Future
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from typing import Any
@@ -68,9 +70,36 @@ class _LockedZygote:
             self._z.close()
 
 
+class _Keeper:
+    """A thread that lives as long as the worker and starts the zygotes.
+
+    A sandboxed process dies with the *thread* that started it (``PR_SET_PDEATHSIG`` and
+    bwrap's ``--die-with-parent`` follow the parent thread): a zygote started by a rollout's
+    thread would take every other rollout's harness and agent with it when that rollout ends."""
+
+    def __init__(self) -> None:
+        self._q: queue.Queue[tuple[Callable[[], Any], Future[Any]]] = queue.Queue()
+        threading.Thread(target=self._loop, name="zygote-keeper", daemon=True).start()
+
+    def _loop(self) -> None:
+        while True:
+            fn, fut = self._q.get()
+            try:
+                fut.set_result(fn())
+            except BaseException as e:
+                fut.set_exception(e)
+
+    def call(self, fn: Callable[[], Any]) -> Any:
+        fut: Future[Any] = Future()
+        self._q.put((fn, fut))
+        return fut.result()
+
+
 def _shared_world() -> Any:
     """A :class:`~hevo.core.worker.RolloutWorld` that many rollout threads can use at once."""
     from hevo.core.worker import RolloutWorld
+
+    keeper = _Keeper()
 
     class SharedWorld(RolloutWorld):
         def __init__(self) -> None:
@@ -83,7 +112,8 @@ def _shared_world() -> Any:
 
         def zygote(self, role: str, key: str, start: Any) -> Any:
             with self._lock:
-                return super().zygote(role, key, lambda: _LockedZygote(start()))
+                return super().zygote(role, key,
+                                      lambda: _LockedZygote(keeper.call(start)))
 
     return SharedWorld()
 

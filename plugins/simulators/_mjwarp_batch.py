@@ -76,7 +76,7 @@ class Layout:
 
     @property
     def width(self) -> int:
-        return self.touch.stop
+        return int(self.touch.stop)
 
 
 #: geom classes of the contact summary (object classes follow: 2 per object label)
@@ -179,8 +179,9 @@ class WorldBatch:
                              nclass=self.nclass)
 
         with wp.ScopedDevice(device):
+            # no forward at qpos0: the objects' default poses interpenetrate (square: 142
+            # contacts); every world is reset to a case before anything reads it
             mjd = mujoco.MjData(mjm)
-            mujoco.mj_forward(mjm, mjd)
             self.m = mjw.put_model(mjm)
             self.d = mjw.put_data(mjm, mjd, nworld=nworld, nconmax=nconmax, njmax=njmax)
             f32 = float
@@ -327,7 +328,7 @@ class WorldBatch:
             for ev in self._events:
                 ev.set()
 
-    def _download(self, worlds: Sequence[int]) -> None:
+    def _download(self, worlds: Sequence[int] | np.ndarray) -> None:
         out = self._out.numpy()
         idx = np.asarray(list(worlds), dtype=np.int64)
         self.obs[idx] = out[idx]

@@ -26,12 +26,15 @@ from ._mjwarp_batch import LEFT_PAD, RIGHT_PAD, Layout
 
 def _touch(rows: np.ndarray, lay: Layout, a: int, b: int) -> np.ndarray:
     t = rows[:, lay.touch]
-    return np.asarray(t[:, a * lay.nclass + b] > 0.5)
+    out: np.ndarray = np.asarray(t[:, a * lay.nclass + b] > 0.5)
+    return out
 
 
 def grasping(rows: np.ndarray, lay: Layout, obj_class: int) -> np.ndarray:
     """robosuite's ``_check_grasp``: both finger pads touch the object's contact geoms."""
-    return _touch(rows, lay, LEFT_PAD, obj_class) & _touch(rows, lay, RIGHT_PAD, obj_class)
+    both: np.ndarray = _touch(rows, lay, LEFT_PAD, obj_class) & _touch(rows, lay, RIGHT_PAD,
+                                                                      obj_class)
+    return both
 
 
 def success(task: str, meta: dict[str, Any], lay: Layout, classes: dict[str, tuple[int, int]],

@@ -1,3 +1,4 @@
+# mypy: ignore-errors
 """Warp kernels of the ``mjwarp`` simulator: robosuite's OSC_POSE controller and GRIP gripper
 controller vectorised over worlds, the per-world freeze, the contact summary and the observation
 gather. Imported only when a batch is built (warp is heavy).

@@ -15,14 +15,14 @@ import numpy as np
 def axisangle_mat(v: np.ndarray) -> np.ndarray:
     angle = float(np.linalg.norm(v))
     if angle < 1e-6:
-        return np.eye(3)
+        return np.asarray(np.eye(3))
     k = v / angle
     kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(angle) * kx + (1 - np.cos(angle)) * kx @ kx
+    return np.asarray(np.eye(3) + np.sin(angle) * kx + (1 - np.cos(angle)) * kx @ kx)
 
 
 def orientation_error(desired: np.ndarray, current: np.ndarray) -> np.ndarray:
-    return 0.5 * sum(np.cross(current[:, i], desired[:, i]) for i in range(3))
+    return np.asarray(0.5 * sum(np.cross(current[:, i], desired[:, i]) for i in range(3)))
 
 
 class CWorlds:

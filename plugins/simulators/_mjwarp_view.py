@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from hevo.core import Frame
 
 _BOX, _SPHERE, _CYL, _PLANE = 6, 2, 5, 0  # mjtGeom values used here
 
@@ -92,9 +93,7 @@ class StateView:
 
     def frame(self, camera: str, width: int, height: int, cam_pos: np.ndarray,
               cam_mat: np.ndarray, body_pose: Any, labels: dict[int, str], depth: bool,
-              seg: bool) -> Any:
-        from hevo.core import Frame
-
+              seg: bool) -> Frame:
         f = 0.5 * height / np.tan(np.deg2rad(self.fovy[camera]) / 2.0)
         cx, cy = (width - 1) / 2.0, (height - 1) / 2.0
         rot = cam_mat @ np.diag([1.0, -1.0, -1.0])  # OpenCV camera frame in the world

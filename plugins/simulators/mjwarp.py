@@ -110,7 +110,8 @@ class MjwarpScene(Scene):
             raise RuntimeError(f"this {self.info.name} scene is closed")
 
     def _row(self) -> np.ndarray:
-        return self._b.obs[self._slot]
+        row: np.ndarray = self._b.obs[self._slot]
+        return row
 
     @property
     def slot(self) -> int:
@@ -252,7 +253,8 @@ class MjwarpScene(Scene):
         self._live()
         row = self._row()
         lay = self._b.layout
-        return self._np.concatenate([row[lay.qpos], row[lay.qvel]]).copy()
+        out: np.ndarray = self._np.concatenate([row[lay.qpos], row[lay.qvel]])
+        return out
 
 
 class MjwarpSimulator(Simulator):

@@ -256,8 +256,8 @@ def test_state_frames_locate_objects(sim: Any) -> None:
     sc = sim.open(Case.parse("stack:3"))
     try:
         for cam in ("agentview", "birdview"):
-            f = sc.render(cam, 160, 120, depth=True)
-            assert f.rgb.shape == (120, 160, 3) and f.depth is not None
+            f = sc.render(cam, 320, 240, depth=True)
+            assert f.rgb.shape == (240, 320, 3) and f.depth is not None
             assert f.segmentation is not None and f.labels == {1: "cubeA", 2: "cubeB"}
             for label, name in f.labels.items():
                 mask = f.segmentation == label
