@@ -27,7 +27,6 @@ network access at all. Secrets are redacted (``core/redact.py``) from everything
 from __future__ import annotations
 
 import json
-import math
 import os
 import re
 import subprocess
@@ -41,6 +40,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import HevoError
+from .stats import wilson
 
 #: bumped when the on-demand files change shape: a report written by another version rebuilds
 FORMAT = "hevo-report-1"
@@ -55,25 +55,6 @@ _LABEL = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
 _SLUG = re.compile(r"^[A-Za-z0-9_.\-]+$")
 _TEMPLATES = files("hevo.core") / "templates"
 
-try:  # the selection engineer's core/stats.py, once it exists; the same formula otherwise
-    from .stats import wilson as _stats_wilson
-except ImportError:  # pragma: no cover - until core/stats.py lands
-    _stats_wilson = None
-
-
-def wilson(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
-    """Wilson score interval (95 % by default) for ``successes`` of ``n``; ``(0, 1)`` for n = 0."""
-    if n <= 0:
-        return (0.0, 1.0)
-    if _stats_wilson is not None:
-        got: Any = _stats_wilson(successes, n)
-        lo, hi = (got.lo, got.hi) if hasattr(got, "lo") else (got[0], got[1])
-        return (float(lo), float(hi))
-    p = successes / n
-    den = 1 + z * z / n
-    mid = (p + z * z / (2 * n)) / den
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return (max(0.0, mid - half), min(1.0, mid + half))
 
 
 # --------------------------------------------------------------------------- reading a run
@@ -145,6 +126,22 @@ def _commit_of(x: Any) -> str | None:
             if isinstance(x.get(k), str) and x[k]:
                 return str(x[k])
     return None
+
+
+def _ci(successes: int, n: int) -> list[float] | None:
+    """The Wilson 95 % interval (``core/stats.py``) as the page shows it; None when nothing ran
+    (a journal whose counts disagree is clamped, not fatal)."""
+    if n <= 0:
+        return None
+    return [round(v, 4) for v in wilson(min(max(successes, 0), n), n)]
+
+
+def _dict(x: Any) -> dict[str, Any]:
+    return x if isinstance(x, dict) else {}
+
+
+def _list(x: Any) -> list[Any]:
+    return x if isinstance(x, list) else []
 
 
 def _num(x: Any) -> int | None:
@@ -242,24 +239,46 @@ class Urls:
 
 
 def _eval_view(x: dict[str, Any]) -> dict[str, Any]:
-    """One evaluation as the page shows it: planned and run counts, successes, Wilson interval."""
+    """One evaluation as the page shows it: cases planned and run, successes, Wilson interval.
+
+    An ``infra_error`` rollout is no outcome (it says nothing about the harness): it counts in
+    ``infra_errors``, not in ``n_run``. The journal's own counts win when it has them."""
     rolls = x["rollouts"]
-    if x["finished"] and x["successes"] is not None:
-        s, n_run = int(x["successes"]), int(x["n_run"] if x["n_run"] is not None else len(rolls))
-    else:
-        s = sum(1 for r in rolls.values() if r.get("success"))
-        n_run = len(rolls)
+    outcomes = [r for r in rolls.values() if r.get("exit_reason") != "infra_error"]
+    s = sum(1 for r in outcomes if r.get("success"))
+    n_run = len(outcomes)
+    if x["finished"]:
+        s = x["successes"] if x["successes"] is not None else s
+        n_run = x["n_run"] if x["n_run"] is not None else n_run
     n = x["n"] if x["n"] is not None else n_run + int(x["saved"] or 0)
     ci = x.get("ci95")
     if not (isinstance(ci, list | tuple) and len(ci) == 2
             and all(isinstance(v, int | float) for v in ci)):
-        ci = list(wilson(s, n_run)) if n_run else None
+        ci = _ci(s, n_run)
     return {"label": x["label"], "commit": x["commit"], "set": x["set"], "successes": s,
             "n": n, "n_run": n_run, "ci95": [round(float(c), 4) for c in ci] if ci else None,
-            "saved": int(x["saved"] or 0), "finished": bool(x["finished"]), "stop": x["stop"],
-            "infra_errors": sum(1 for r in rolls.values()
-                                if r.get("exit_reason") == "infra_error"),
+            "saved": int(x["saved"] or 0), "finished": bool(x["finished"]),
+            "stop": x["stop"] if x["stop"] not in (None, "complete") else None,
+            "infra_errors": len(rolls) - len(outcomes),
             "cost_usd": round(sum(float(r.get("cost_usd") or 0) for r in rolls.values()), 6)}
+
+
+def _result_view(res: Any, fallback: dict[str, Any] | None) -> dict[str, Any] | None:
+    """A round's own record of an evaluation (``champion_result``/``challenger_result``: the
+    counts its decision used), over the evaluation's journal view."""
+    if not isinstance(res, dict) or _num(res.get("n_run")) is None:
+        return fallback
+    s, n_run = _num(res.get("successes")) or 0, _num(res.get("n_run")) or 0
+    out = dict(fallback or {})
+    out.update({"successes": s, "n_run": n_run, "n": _num(res.get("n")) or n_run,
+                "ci95": _ci(s, n_run),
+                "stop": res.get("stop") if res.get("stop") not in (None, "complete") else None,
+                "infra_errors": _num(res.get("n_infra")) or out.get("infra_errors", 0)})
+    out.setdefault("label", res.get("label"))
+    out.setdefault("commit", res.get("commit"))
+    out.setdefault("finished", True)
+    out.setdefault("saved", max(0, out["n"] - n_run))
+    return out
 
 
 #: one character per rollout outcome in the case grid
@@ -374,7 +393,7 @@ def load_run(run_dir: Path, idx: int, urls: Urls, git: GitReader | None = None,
     for t in sorted(rounds):
         r = rounds[t]
         rd = r["round"]
-        dec = rd.get("decision") if isinstance(rd.get("decision"), dict) else {}
+        dec = _dict(rd.get("decision"))
         champ = _commit_of(rd.get("champion")) or champion
         chall = _commit_of(rd.get("challenger"))
         champ_at[t] = champ
@@ -386,9 +405,11 @@ def load_run(run_dir: Path, idx: int, urls: Urls, git: GitReader | None = None,
             "reason": str(dec.get("reason", "")), "statistic": dec.get("statistic") or {},
             "attempts": _num(rd.get("attempts")), "summary": str(rd.get("summary", "")),
             "saved": _num(rd.get("saved_rollouts")) or 0,
-            "champion_eval": view_of(champ) or _fallback_eval(rd, "champion"),
-            "challenger_eval": view_of(chall) or (_fallback_eval(rd, "challenger") if chall
-                                                  else None),
+            "champion_eval": _result_view(rd.get("champion_result"),
+                                          view_of(champ) or _fallback_eval(rd, "champion")),
+            "challenger_eval": _result_view(rd.get("challenger_result"), view_of(chall) or (
+                _fallback_eval(rd, "challenger") if chall else None)),
+            "extra_cases": _num(rd.get("extra_cases")) or 0,
             "timings": r.get("timings") or {},
             "extra": {k: v for k, v in rd.items() if k not in _ROUND_KNOWN},
         })
@@ -408,7 +429,7 @@ def load_run(run_dir: Path, idx: int, urls: Urls, git: GitReader | None = None,
             "attempts": sum(1 for g in gates if g.get("round") == t),
             "summary": str(passed.get("summary", "")) if passed else "", "saved": 0,
             "champion_eval": view_of(champion), "challenger_eval": cv, "timings": {},
-            "extra": {}})
+            "extra_cases": 0, "extra": {}})
 
     # ---- the lineage: one node per commit (and one per gated attempt that made none)
     nodes: dict[str, dict[str, Any]] = {}
@@ -433,7 +454,7 @@ def load_run(run_dir: Path, idx: int, urls: Urls, git: GitReader | None = None,
         key = c or f"r{t:03d}-a{_num(g.get('attempt')) or 0}"
         n = node(key, c, "gate" if not g.get("passed") else "evaluating", t)
         n["summary"] = n["summary"] or str(g.get("summary") or "")
-        res = g.get("result") if isinstance(g.get("result"), dict) else {}
+        res = _dict(g.get("result"))
         n["attempts"].append({
             "round": t, "attempt": _num(g.get("attempt")), "passed": bool(g.get("passed")),
             "failures": list(g.get("failures") or []), "reasons": list(g.get("reasons") or []),
@@ -454,6 +475,7 @@ def load_run(run_dir: Path, idx: int, urls: Urls, git: GitReader | None = None,
         kind = "promoted" if rd["promoted"] else ("evaluating" if rd["pending"] else "rejected")
         n = node(c, c, kind, rd["index"])
         n["summary"] = n["summary"] or rd["summary"]
+        n["result"] = rd["challenger_eval"]  # the counts its decision used
         if n["parent"] is None:
             n["parent"] = rd["champion"]
         if not rd["pending"]:
@@ -479,7 +501,7 @@ def load_run(run_dir: Path, idx: int, urls: Urls, git: GitReader | None = None,
         n["subject"] = (n["message"].splitlines() or [""])[0] if n["message"] else ""
         n["time"] = meta.get("time")
         n["author"] = meta.get("author")
-        n["train"] = view_of(c)
+        n["train"] = n.pop("result", None) or view_of(c)
         n["heldout"] = [{"node": k, **(view_of(c, "heldout") or {})} for k, h in heldout.items()
                         if _commit_of(h.get("commit")) == c]
         n["in_repo"] = bool(meta)
@@ -492,7 +514,7 @@ def load_run(run_dir: Path, idx: int, urls: Urls, git: GitReader | None = None,
         s, n_ = _num(h.get("successes")), _num(h.get("n_run", h.get("n")))
         if v is None and s is not None and n_:
             v = {"label": f"heldout-{(c or '')[:12]}", "successes": s, "n": _num(h.get("n")),
-                 "n_run": n_, "ci95": list(wilson(s, n_))}
+                 "n_run": n_, "ci95": _ci(s, n_)}
         held.append({"node": name, "commit": c, **(v or {})})
     rolls = [r for r in recs if r["event"] == "rollout"]
     cost = {
@@ -542,19 +564,20 @@ def load_run(run_dir: Path, idx: int, urls: Urls, git: GitReader | None = None,
 
 
 _ROUND_KNOWN = {"index", "champion", "challenger", "gate", "attempts", "champion_successes",
-                "challenger_successes", "decision", "summary", "usage", "saved_rollouts"}
+                "challenger_successes", "decision", "summary", "usage", "saved_rollouts",
+                "champion_result", "challenger_result", "extra_cases"}
 
 
 def _fallback_eval(rd: dict[str, Any], who: str) -> dict[str, Any] | None:
     """A round's own counts when the evaluation's journal records are not there."""
     s = _num(rd.get(f"{who}_successes"))
-    obj = rd.get(who) if isinstance(rd.get(who), dict) else {}
+    obj = _dict(rd.get(who))
     s = _num(obj.get("successes")) if s is None else s
     n = _num(obj.get("n_run", obj.get("n")))
     if s is None:
         return None
     return {"successes": s, "n": _num(obj.get("n")) or n, "n_run": n,
-            "ci95": list(wilson(s, n)) if n else None, "saved": 0, "finished": True}
+            "ci95": _ci(s, n or 0), "saved": 0, "finished": True}
 
 
 def _live_views(dirs: Sequence[Path], evals: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
@@ -693,7 +716,7 @@ def rollout_payload(run_dir: Path, idx: int, label: str, slug: str, urls: Urls,
 
     timeline = []
     cut_text = 0
-    events = raw.get("timeline") if isinstance(raw.get("timeline"), list) else []
+    events = _list(raw.get("timeline"))
     for i, e in enumerate(events):
         if not isinstance(e, dict):
             continue
@@ -710,8 +733,8 @@ def rollout_payload(run_dir: Path, idx: int, label: str, slug: str, urls: Urls,
     for p in raw.get("frames") or []:
         frame(p, None)
     err, c2 = _cut(str(raw.get("error") or ""), TEXT_CHARS)
-    case = raw.get("case") if isinstance(raw.get("case"), dict) else {}
-    usage = raw.get("usage") if isinstance(raw.get("usage"), dict) else {}
+    case = _dict(raw.get("case"))
+    usage = _dict(raw.get("usage"))
     ev = journal_event or {}
     return {
         "label": label, "slug": slug, "case": f"{case.get('task')}:{case.get('seed')}",

@@ -370,13 +370,50 @@ def test_model_follows_the_journal(quick_run: Path) -> None:
         assert len(codes) == (20 if label.startswith("train-") else 10)
 
 
-def test_wilson() -> None:
-    assert hr.wilson(0, 0) == (0.0, 1.0)
-    lo, hi = hr.wilson(13, 20)
-    assert (round(lo, 3), round(hi, 3)) == (0.433, 0.819)  # the textbook values
-    lo, hi = hr.wilson(20, 20)
-    assert hi == 1.0 and 0.83 < lo < 0.84
-    assert hr.wilson(0, 5)[0] == 0.0
+def test_intervals_are_core_stats_wilson() -> None:
+    from hevo.core.stats import wilson
+
+    assert hr._ci(13, 20) == [round(v, 4) for v in wilson(13, 20)]
+    assert hr._ci(13, 20) == [0.4329, 0.8188]  # the textbook values
+    assert hr._ci(0, 0) is None
+    assert hr._ci(25, 20) == hr._ci(20, 20)  # counts that disagree are clamped, not fatal
+
+
+def test_secrets_are_not_shown(quick_run: Path, tmp_path: Path,
+                               monkeypatch: pytest.MonkeyPatch) -> None:
+    """A secret in a rollout's text, a commit message or a gate reason stays out of every file
+    the report writes (``core/redact.py``)."""
+    secret = "s3cr3t-Value-8675309-xyz"
+    monkeypatch.setenv("MY_SERVICE_TOKEN", secret)
+    run = tmp_path / "run"
+    shutil.copytree(quick_run, run, ignore=shutil.ignore_patterns("report"))
+    rec_path = next((run / "rollouts").glob("train-*/lift__0.json"))
+    rec = json.loads(rec_path.read_text())
+    rec["timeline"][0]["text"] = f"the key is {secret}; also sk-ant-api03-{'A' * 40}"
+    rec_path.write_text(json.dumps(rec))
+    lines = (run / "journal.jsonl").read_text().splitlines()
+    recs = [json.loads(x) for x in lines]
+    gate = next(r for r in recs if r["event"] == "gate" and not r["passed"])
+    extra = {**gate, "seq": len(recs), "commit": None, "attempt": 9,
+             "reasons": [f"printed {secret}"]}
+    (run / "journal.jsonl").write_text("\n".join([*lines, json.dumps(extra)]) + "\n")
+    repo = Path(json.loads(lines[0])["harness"])
+    clone = tmp_path / "harness"
+    subprocess.run(["git", "clone", "-q", str(repo), str(clone)], check=True)
+    (clone / "NOTES.md").write_text("x\n")
+    git(clone, "add", "NOTES.md")
+    git(clone, "commit", "-q", "-m", f"leak {secret}")
+    sha = git(clone, "rev-parse", "HEAD")
+    text = (run / "journal.jsonl").read_text().replace(str(repo), str(clone))
+    extra2 = {**gate, "seq": len(recs) + 1, "commit": sha, "attempt": 8, "summary": "leak"}
+    (run / "journal.jsonl").write_text(text + json.dumps(extra2) + "\n")
+    out = hr.write_html_report([run])
+    written = [p for p in (run / "report").rglob("*") if p.is_file() and p.suffix != ".jpg"]
+    assert any(sha in p.name for p in written)  # the leaking commit's diff file is there
+    for p in written:
+        body = p.read_text()
+        assert secret not in body and "sk-ant-api03-" not in body, p
+    assert "REDACTED" in Path(out["path"]).read_text()
 
 
 def test_a_round_in_progress_and_an_older_journal(quick_run: Path, tmp_path: Path) -> None:
