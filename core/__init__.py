@@ -41,6 +41,7 @@ if TYPE_CHECKING:
         HevoError,
         PluginError,
         ResumeError,
+        SandboxError,
         SpecError,
     )
     from .gate import is_protected
@@ -94,6 +95,7 @@ _WHERE = {
     "ProposalRequest": "contracts",
     "RejectedEntry": "models",
     "ResumeError": "errors",
+    "SandboxError": "errors",
     "Rollout": "models",
     "RolloutJob": "contracts",
     "RolloutOutcome": "contracts",
@@ -168,6 +170,7 @@ __all__ = [
     "RolloutJob",
     "RolloutOutcome",
     "Round",
+    "SandboxError",
     "Scene",
     "Selector",
     "SelectorContext",
