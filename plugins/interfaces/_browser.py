@@ -334,6 +334,10 @@ class BrowserCrashed(BrowserError):
     """The page or the browser died, or stopped answering; open a new page and retry."""
 
 
+class _ServiceLost(BrowserCrashed):
+    """The connection to the host's browser service broke (the service has gone)."""
+
+
 class _Loop:
     """An asyncio loop on a daemon thread; :meth:`run` submits a coroutine and waits."""
 
@@ -706,15 +710,18 @@ class ServiceClient:
         try:
             self._sock.sendall((json.dumps(msg) + "\n").encode())
             line = self._file.readline()
-        except OSError as e:
+        except TimeoutError as e:
             # a reply may still be on its way: this connection is out of step, drop it (its
             # pages go with it; the next call connects again)
             self._drop()
-            raise BrowserCrashed(f"the browser service did not answer within {timeout:.0f} s "
-                                 f"({type(e).__name__}: {e})") from e
+            raise BrowserCrashed(f"the browser service did not answer within {timeout:.0f} s"
+                                 ) from e
+        except OSError as e:
+            self._drop()
+            raise _ServiceLost(f"the browser service has gone ({type(e).__name__}: {e})") from e
         if not line:
             self._drop()
-            raise BrowserCrashed("the browser service has gone")
+            raise _ServiceLost("the browser service has gone")
         reply: dict[str, Any] = json.loads(line)
         if reply.get("op") == "error":
             if reply.get("crashed"):
@@ -723,13 +730,20 @@ class ServiceClient:
         return reply
 
     def call(self, msg: dict[str, Any], timeout: float = 150.0) -> dict[str, Any]:
-        """One request and its reply (connecting, or starting a new service, if the old one has
-        gone: the caller's pages on the old one are gone then too)."""
+        """One request and its reply. A service that has gone is replaced (connecting to, or
+        starting, another): a request about no page is sent again there; one about a page
+        raises :class:`BrowserCrashed`, since the page went with the service."""
         with self._lock:
-            if self._sock is None:
-                self.open()
-                self.reconnects += 1
-            return self._request_locked(msg, timeout)
+            for attempt in (0, 1):
+                if self._sock is None:
+                    self.open()
+                    self.reconnects += 1
+                try:
+                    return self._request_locked(msg, timeout)
+                except _ServiceLost:
+                    if attempt or "page" in msg:
+                        raise
+            raise AssertionError("unreachable")
 
     def status(self) -> dict[str, Any]:
         return self.call({"op": "status"}, 30)
