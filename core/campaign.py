@@ -45,7 +45,7 @@ from .models import (
     Usage,
 )
 from .plugins import Registry, registry
-from .redact import redact_json
+from .redact import Redactor
 from .seeding import rollout_seed, stable_seed
 from .spec import CampaignSpec, dump_resolved
 
@@ -112,12 +112,14 @@ class Campaign:
     # ------------------------------------------------------------------ setup
     def _prepare(self) -> None:
         self.dir.mkdir(parents=True, exist_ok=True)
-        # secrets (an agent's api_key in the spec) never reach the run directory; both sides of
-        # the resume comparison are redacted alike
-        resolved = redact_json(dump_resolved(self.spec))
+        # key formats (an agent's api_key written into the spec) never reach the run directory;
+        # both sides of the resume comparison are redacted alike. The environment's values are
+        # not matched here: the spec is the author's text, not output
+        red = Redactor(env={})
+        resolved = red.json(dump_resolved(self.spec))
         spec_file = self.dir / "spec.json"
         if spec_file.exists():
-            old = redact_json(json.loads(spec_file.read_text()))
+            old = red.json(json.loads(spec_file.read_text()))
             diffs = _diff(old, resolved, skip=MUTABLE_FIELDS)
             if diffs:
                 raise ResumeError(

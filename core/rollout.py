@@ -645,6 +645,8 @@ def run_rollout(job: RolloutJob, world_: RolloutWorld | None = None,
 
     frames = _pick_frames(session, controls, job.max_frames)
     truncated = dict(client.truncated) if client is not None else {}
+    for k, n in session.truncated.items():
+        truncated[k] = truncated.get(k, 0) + n
     out = Rollout(
         case=job.case, harness_commit=job.harness_commit, agent=agent_name, success=success,
         exit_reason=session.exit_reason or ExitReason.agent_stopped,

@@ -8,6 +8,11 @@ from typing import Any
 from .models import Case, ExitReason, TimelineEvent, Usage
 from .tools import Toolbox, ToolResult
 
+#: bounds on what an agent can make the control plane keep: events in the timeline, and the
+#: characters of the text the agent itself writes (tool results are bounded where they arise)
+MAX_EVENTS = 5000
+MAX_AGENT_TEXT_CHARS = 1_000_000
+
 
 class AgentSession:
     """What a :class:`~hevo.core.TaskAgent` gets. Created by the rollout runner.
@@ -44,6 +49,9 @@ class AgentSession:
         self.tool_calls = 0
         self.turns = 0
         self.exit_reason: ExitReason | None = None
+        #: what the session did not keep of what the agent sent (its text beyond the budget)
+        self.truncated: dict[str, int] = {}
+        self._text_left = MAX_AGENT_TEXT_CHARS
 
     # ---- limits
     @property
@@ -67,21 +75,34 @@ class AgentSession:
         self.timeline.append(TimelineEvent(t=round(self.elapsed(), 4), **kw))
         return len(self.timeline) - 1
 
+    def _agent_text(self, kind: str, text: str, **kw: Any) -> None:
+        """An event whose size the agent decides (its turns, messages, errors, notes): kept
+        within the session's event and text budget, the rest counted in ``truncated``."""
+        if len(self.timeline) >= MAX_EVENTS:
+            self.truncated["agent_events"] = self.truncated.get("agent_events", 0) + 1
+            return
+        if len(text) > self._text_left:
+            self.truncated["agent_text_chars"] = (self.truncated.get("agent_text_chars", 0)
+                                                  + len(text) - self._text_left)
+            text = text[:self._text_left]
+        self._text_left -= len(text)
+        self._add(kind=kind, text=text, **kw)
+
     def note(self, text: str, data: dict[str, Any] | None = None) -> None:
-        self._add(kind="note", text=text, data=data)
+        self._agent_text("note", text, data=data)
 
     def record_turn(self, text: str = "", usage: Usage | None = None) -> None:
         """A model turn (the agent's reasoning or message before its tool calls)."""
         self.turns += 1
         if usage is not None:
             self.usage = self.usage + usage
-        self._add(kind="turn", text=text)
+        self._agent_text("turn", text)
 
     def record_message(self, text: str) -> None:
-        self._add(kind="message", text=text)
+        self._agent_text("message", text)
 
     def record_error(self, text: str) -> None:
-        self._add(kind="error", text=text, is_error=True)
+        self._agent_text("error", text, is_error=True)
 
     def tool_specs(self) -> list[dict[str, Any]]:
         return [t.spec() for t in self.toolbox]
