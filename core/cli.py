@@ -77,6 +77,24 @@ def _parser() -> argparse.ArgumentParser:
                     help="address to bind (default 127.0.0.1: this machine only)")
     sv.add_argument("--live-dir", type=Path, action="append", default=[],
                     help="a folder of live-view announcements besides RUN_DIR/live (repeat)")
+
+    pn = sub.add_parser("plan", help="rollouts a selector needs for a gain, and its "
+                        "false-promotion rate, before anything runs")
+    pn.add_argument("--selector", default="paired_test",
+                    help="champion_challenger, paired_test, sequential or unconditional")
+    pn.add_argument("--baseline", type=float, default=0.5, help="champion's success rate")
+    pn.add_argument("--gain", type=float, default=0.1, help="smallest gain worth detecting")
+    pn.add_argument("--alpha", type=float, default=0.05, help="paired/sequential test level")
+    pn.add_argument("--power", type=float, default=0.8, help="power wanted at that gain")
+    pn.add_argument("--concentration", type=float, default=None,
+                    help="case heterogeneity (Beta concentration); default: independent cases")
+    pn.add_argument("--b", type=int, default=None, help="evaluate this B instead of searching")
+    pn.add_argument("--block", type=int, default=10, help="sequential: cases per look")
+    pn.add_argument("--max-cases", type=int, default=None,
+                    help="sequential: most cases per decision (default: the first of 200..1000 "
+                    "that reaches the power)")
+    pn.add_argument("--sims", type=int, default=2000, help="sequential: simulated decisions")
+    pn.add_argument("--json", action="store_true", help="machine-readable output")
     return p
 
 
@@ -285,8 +303,22 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 3 if grid.stopped else 0
 
 
+def cmd_plan(args: argparse.Namespace) -> int:
+    from .plan import plan, print_plan
+
+    p = plan(args.selector, baseline=args.baseline, gain=args.gain, alpha=args.alpha,
+             power=args.power, concentration=args.concentration, b=args.b, block=args.block,
+             max_cases=args.max_cases, sims=args.sims)
+    if args.json:
+        print(json.dumps(p, indent=2))
+    else:
+        print_plan(p)
+    return 0
+
+
 _COMMANDS: dict[str, Any] = {
     "eval": cmd_eval,
+    "plan": cmd_plan,
     "try": cmd_try,
     "run": cmd_run,
     "validate": cmd_validate,

@@ -36,7 +36,7 @@ from .models import (
     Round,
     StrictConfig,
 )
-from .stats import PairedCounts
+from .stats import PairedCounts, paired_from_outcomes
 
 if TYPE_CHECKING:
     import numpy as np
@@ -459,14 +459,7 @@ class Pairing:
     @property
     def counts(self) -> PairedCounts:
         """Both / wins / losses / neither over the cases both harnesses ran."""
-        both = wins = losses = neither = 0
-        for key, ok in self.challenger.items():
-            c = self.champion[key]
-            both += ok and c
-            wins += ok and not c
-            losses += c and not ok
-            neither += not ok and not c
-        return PairedCounts(both, wins, losses, neither)
+        return paired_from_outcomes(self.champion, self.challenger)
 
     @property
     def could_win(self) -> int:

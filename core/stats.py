@@ -48,7 +48,9 @@ __all__ = [
     "case_probabilities",
     "clopper_pearson",
     "fixed_promote_probability",
+    "format_rate",
     "paired_difference_ci",
+    "paired_from_outcomes",
     "rate_summary",
     "sequential_looks",
     "sequential_operating_characteristics",
@@ -106,6 +108,16 @@ def rate_summary(successes: int, n_run: int, n: int | None = None, level: float 
     return {"n": n_run if n is None else n, "n_run": n_run, "successes": successes,
             "rate": round(successes / n_run, 4) if n_run else None,
             "ci95": wilson(successes, n_run, level).as_list()}
+
+
+def format_rate(successes: int, n_run: int, n: int | None = None) -> str:
+    """``12/20 (39-80%)``; ``3/8 of 20 run (14-69%)`` when fewer cases ran than were planned.
+    The one way a rate is printed (status, report, ``hevo eval`` grids)."""
+    lo, hi = wilson(successes, n_run)
+    span = f"({100 * lo:.0f}-{100 * hi:.0f}%)"
+    if n is not None and n_run < n:
+        return f"{successes}/{n_run} of {n} run {span}"
+    return f"{successes}/{n_run} {span}"
 
 
 # --------------------------------------------------------------------------- binomial tails
@@ -236,6 +248,20 @@ class PairedCounts:
                 "p_one_sided": round(sign_test_p(self.wins, self.losses), 6)}
 
 
+def paired_from_outcomes(champion: dict[str, bool], challenger: dict[str, bool]) -> PairedCounts:
+    """Pair two harnesses' outcomes (case key -> success) on the cases both have."""
+    both = wins = losses = neither = 0
+    for key, ok in challenger.items():
+        if key not in champion:
+            continue
+        c = champion[key]
+        both += ok and c
+        wins += ok and not c
+        losses += c and not ok
+        neither += not ok and not c
+    return PairedCounts(both, wins, losses, neither)
+
+
 def paired_difference_ci(c: PairedCounts, level: float = 0.95) -> Interval:
     """Newcombe's (1998, method 10) score interval for ``challenger rate - champion rate`` on
     the same cases: Wilson intervals of the two rates combined with the observed correlation of
@@ -360,6 +386,18 @@ class SequentialDesign:
                              "alternative) must be in (0.5, 1)")
         if self.block < 1 or self.max_cases < 1:
             raise ValueError("block and max_cases must be >= 1")
+
+    @classmethod
+    def for_gain(cls, alpha: float, baseline: float, min_gain: float, *, block: int = 10,
+                 max_cases: int = 400, spending: Spending = "pocock",
+                 futility: float | None = -1.2) -> SequentialDesign:
+        """The design for detecting ``min_gain`` over a champion at ``baseline``: the design
+        alternative is the challenger's share of discordant cases when cases are independent
+        (the least favourable case: most discordance for a given gain)."""
+        pw, pl = case_probabilities(baseline, min(min_gain, 1 - baseline), None)
+        theta1 = min(0.999, max(0.5001, pw / (pw + pl))) if pw + pl > 0 else 0.6
+        return cls(alpha=alpha, theta1=theta1, block=block, max_cases=max_cases,
+                   spending=spending, futility=futility)
 
     def spent(self, cases: int) -> float:
         """Alpha spent by a look after ``cases`` cases (Lan-DeMets spending functions)."""

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import HevoError
-from .stats import PairedCounts, rate_summary
+from .stats import format_rate, paired_from_outcomes, rate_summary
 
 
 def _read(run_dir: Path) -> tuple[list[dict[str, Any]], dict[str, Any]]:
@@ -71,18 +71,8 @@ def _paired(outcomes: dict[str, dict[str, bool]], champion: str, challenger: str
             ) -> dict[str, Any] | None:
     if challenger is None:
         return None
-    a = outcomes.get(f"train-{champion[:12]}", {})
-    b = outcomes.get(f"train-{challenger[:12]}", {})
-    both = wins = losses = neither = 0
-    for case, ok in b.items():
-        if case not in a:
-            continue
-        c = a[case]
-        both += ok and c
-        wins += ok and not c
-        losses += c and not ok
-        neither += not ok and not c
-    pc = PairedCounts(both, wins, losses, neither)
+    pc = paired_from_outcomes(outcomes.get(f"train-{champion[:12]}", {}),
+                              outcomes.get(f"train-{challenger[:12]}", {}))
     return pc.summary() if pc.n else None
 
 
@@ -166,13 +156,7 @@ def load_status(run_dir: Path) -> dict[str, Any]:
 
 def fmt_result(x: dict[str, Any] | None) -> str:
     """``12/20 (39-80%)``, or ``0/2 of 4 run (0-66%)`` for an evaluation that stopped early."""
-    if not x:
-        return "-"
-    lo, hi = x["ci95"]
-    span = f"({100 * lo:.0f}-{100 * hi:.0f}%)"
-    if x["n_run"] < x["n"]:
-        return f"{x['successes']}/{x['n_run']} of {x['n']} run {span}"
-    return f"{x['successes']}/{x['n_run']} {span}"
+    return format_rate(x["successes"], x["n_run"], x["n"]) if x else "-"
 
 
 def print_status(run_dir: Path, console: Any = None) -> None:

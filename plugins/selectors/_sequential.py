@@ -31,7 +31,7 @@ from hevo.core import (
     interleave_by_task,
     pair_evaluations,
 )
-from hevo.core.stats import Look, SequentialDesign, case_probabilities, sequential_looks
+from hevo.core.stats import Look, SequentialDesign, sequential_looks
 from pydantic import Field
 
 __all__ = ["Sequential"]
@@ -94,11 +94,9 @@ class Sequential(Selector):
         # fixed before any outcome: the training sample, extended only as far as the spec lets
         reach = base + (ctx.extra_cases_max if ctx is not None else 0)
         n_max = max(base, min(c.max_cases, reach))
-        pw, pl = case_probabilities(c.baseline, min(c.min_gain, 1 - c.baseline), None)
-        theta1 = min(0.999, max(0.5001, pw / (pw + pl)))
-        return SequentialDesign(alpha=max(1e-12, self.alpha_for(ctx)), theta1=theta1,
-                                block=c.block, max_cases=n_max, spending=c.spending,
-                                futility=c.futility)
+        return SequentialDesign.for_gain(max(1e-12, self.alpha_for(ctx)), c.baseline,
+                                         c.min_gain, block=c.block, max_cases=n_max,
+                                         spending=c.spending, futility=c.futility)
 
     # ------------------------------------------------------------------ the contract
     def order(self, champion: Evaluation, cases: Sequence[Case],
