@@ -254,6 +254,183 @@ def test_execute_refreshes_the_cloud_and_moves_the_real_gripper(iface: ViserInte
         c.close()
 
 
+# --------------------------------------------------------------------------- drawing on demand
+
+
+def page_stats(iface: ViserInterface) -> dict[str, int]:
+    page = iface.agent_page()
+    assert page is not None
+    return dict(page.evaluate("() => Object.assign({}, window.__hevo.stats)"))
+
+
+def test_one_frame_per_picture_and_none_between(iface: ViserInterface, sim: Any) -> None:
+    scene = sim.open(Case(task="lift", seed=5))
+    c = iface.open(scene)
+    try:
+        c.screenshot("oblique")
+        p = c.robot_pose()
+        s0 = page_stats(iface)
+        c.set_target(Pose((p.pos[0] + 0.05, p.pos[1], p.pos[2]), p.quat))
+        c.screenshot("oblique")
+        s1 = page_stats(iface)
+        assert s1["frames"] - s0["frames"] == 1, (s0, s1)
+        # updates sent while nobody asks for a picture draw nothing
+        for dx in (0.01, 0.02, 0.03):
+            c.set_target(Pose((p.pos[0] + dx, p.pos[1], p.pos[2]), p.quat))
+            c._sync()  # sent to the page now, as for a live viewer
+        iface._page_ready()[0].wait_for_text(iface._token(), 0, 30)  # ... and committed
+        assert page_stats(iface)["frames"] == s1["frames"]
+        # a move redraws over the cached cloud layer; an execute and a camera change do not
+        c.screenshot("oblique")
+        s2 = page_stats(iface)
+        assert s2["static"] == s1["static"] and s2["composed"] == s1["composed"] + 1
+        c.screenshot("front")
+        assert page_stats(iface)["static"] == s2["static"] + 1
+    finally:
+        c.close()
+
+
+def test_the_layered_picture_is_the_full_draw(iface: ViserInterface, sim: Any) -> None:
+    """The cached cloud layer with the grippers drawn over it gives the pixels that drawing
+    everything gives."""
+    scene = sim.open(Case(task="lift", seed=6))
+    c = iface.open(scene)
+    try:
+        p = c.robot_pose()
+        c.screenshot("oblique")  # the cloud layer, cached
+        c.set_target(Pose((p.pos[0] + 0.04, p.pos[1] - 0.06, p.pos[2] - 0.05), p.quat))
+        layered = decode(c.screenshot("oblique").data)
+        assert c.timings[-1]["static_draws"] == page_stats(iface)["static"]
+        page, _ = iface._page_ready()
+        stage = iface._stage
+        assert stage is not None
+        data, _ = page.draw(iface._token(), 30, layered=False,
+                            static_version=stage.static_version, static_names=())
+        full = decode(data)
+        diff = np.abs(full.astype(int) - layered.astype(int)).sum(-1)
+        assert (diff > 0).mean() < 0.001, f"{int((diff > 0).sum())} pixels differ"
+        assert magenta(layered).sum() > 50
+    finally:
+        c.close()
+
+
+def test_jpeg_where_the_harness_asks(iface: ViserInterface, sim: Any) -> None:
+    scene = sim.open(Case(task="lift", seed=0))
+    c = iface.open(scene)
+    try:
+        png = c.screenshot("top")
+        jpg = c.screenshot("top", format="jpeg")
+        assert png.format == "png" and png.data[:8] == b"\x89PNG\r\n\x1a\n"
+        assert jpg.format == "jpeg" and jpg.data[:3] == b"\xff\xd8\xff"
+        a, b = decode(png.data).astype(int), decode(jpg.data).astype(int)
+        assert np.abs(a - b).mean() < 8, "the JPEG is not the same picture"
+        with pytest.raises(ValueError, match="png or jpeg"):
+            c.screenshot("top", format="gif")
+        assert c.frames()[-1][0].endswith(".jpg")
+    finally:
+        c.close()
+
+
+def test_point_cloud_is_the_guis_own_and_costs_no_render(iface: ViserInterface, sim: Any
+                                                         ) -> None:
+    scene = sim.open(Case(task="lift", seed=7))
+    renders: list[str] = []
+    real = scene.render
+
+    def counted(camera: str, *a: Any, **k: Any) -> Any:
+        renders.append(camera)
+        return real(camera, *a, **k)
+
+    scene.render = counted  # type: ignore[method-assign]
+    c = iface.open(scene)
+    try:
+        c.screenshot()  # the GUI's cloud: the cloud views rendered once (at open)
+        n = len(renders)
+        assert n == len(iface.config.control.cloud_views)
+        xyz, rgb = c.point_cloud(5000)
+        assert len(renders) == n, "point_cloud rendered again though nothing moved"
+        assert xyz.shape == (5000, 3) and xyz.dtype == np.float32
+        assert rgb.shape == (5000, 3) and rgb.dtype == np.uint8
+        lo, hi = (np.asarray(v) for v in scene.workspace())
+        m = iface.config.control.cloud_margin_m
+        assert np.all(xyz >= lo - m - 1e-6) and np.all(xyz <= hi + m + 1e-6)
+        again = c.point_cloud(5000)
+        assert np.array_equal(again[0], xyz), "the same cloud twice, the same points"
+        cube = np.asarray(scene.object_position("cube"))
+        near = np.linalg.norm(xyz - cube, axis=1) < 0.03
+        assert near.sum() > 5 and (rgb[near, 0] > rgb[near, 1] + 40).mean() > 0.5, \
+            "the red cube is not in the cloud"
+        gui_xyz, _ = c.gui_cloud()
+        assert len(gui_xyz) < len(c._cam.fused_cloud()[0]), "the GUI's cloud is not thinned"
+        with pytest.raises(ValueError):
+            c.point_cloud(0)
+    finally:
+        scene.render = real  # type: ignore[method-assign]
+        c.close()
+
+
+def test_after_an_execute_the_cloud_is_drawn_off_the_critical_path(iface: ViserInterface,
+                                                                   sim: Any) -> None:
+    scene = sim.open(Case(task="lift", seed=8))
+    c = iface.open(scene)
+    try:
+        c.screenshot("front")
+        p = c.robot_pose()
+        c.set_target(Pose((p.pos[0] + 0.08, p.pos[1], p.pos[2] - 0.05), p.quat))
+        before = page_stats(iface)["static"]
+        c.execute(max_steps=40)
+        c._join_prefetch()  # what the agent's turn leaves time for
+        assert not c.prefetch_errors, c.prefetch_errors
+        assert page_stats(iface)["static"] == before + 1, "the new cloud was not drawn ahead"
+        img = decode(c.screenshot("front").data)
+        assert c.timings[-1]["static_draws"] == before + 1, "the picture drew the cloud again"
+        fresh = decode(c.screenshot("front", format="png").data)
+        assert np.array_equal(img, fresh)
+    finally:
+        c.close()
+
+
+# --------------------------------------------------------------------------- harness tools
+
+
+def test_the_baseline_harness_works_the_same_on_both_interfaces(iface: ViserInterface,
+                                                                sim: Any) -> None:
+    """The same tool calls on the same case give the same answers through the camera and the
+    viser interface (they share the controller and perception); only the pictures differ."""
+    from hevo.core.harness import LoadedHarness
+    from hevo.plugins.interfaces.camera import CameraInterface
+
+    root = Path(__file__).resolve().parents[3] / "harnesses" / "baseline"
+    h = LoadedHarness(root)
+    calls: list[tuple[str, dict[str, Any]]] = [
+        ("list_objects", {}), ("get_state", {}), ("locate", {"object": "cube"}),
+        ("move_target", {"dx": 0.03, "dy": -0.02, "dz": -0.04}), ("gripper", {"action": "open"}),
+        ("execute", {}), ("rotate_target", {"yaw_deg": 20}), ("get_state", {}),
+        ("screenshot", {}), ("screenshot", {"view": "agentview"}),
+    ]
+    answers = []
+    for make in (lambda s: CameraInterface(iface.config.control).open(s), iface.open):
+        scene = sim.open(Case(task="lift", seed=9))
+        controls = make(scene)
+        try:
+            box = h.module.build_tools(controls, dict(h.manifest.params))
+            out = []
+            for name, args in calls:
+                tool = box.get(name)
+                assert tool is not None, name
+                r = tool.call(args)
+                assert not r.is_error, (name, r.text)
+                if name == "screenshot":
+                    assert r.images and decode(r.images[0].data).shape == (256, 256, 3)
+                    out.append(r.text.split("\n", 1)[1])  # the state line, not the view list
+                else:
+                    out.append(r.text)
+            answers.append(out)
+        finally:
+            controls.close()
+    assert answers[0] == answers[1]
+
+
 # --------------------------------------------------------------------------- live view
 
 
