@@ -23,6 +23,8 @@ _CONTRACTS = (
     "make_evaluation",
 )
 
+_PLUGIN_CONTRACTS = ("ExecutorContract", "OptimizerContract", "fake_jobs")
+
 _SERVERS = (
     "Call",
     "ChatServer",
@@ -41,7 +43,7 @@ _SERVERS = (
     "run_with",
 )
 
-__all__ = [*_CONTRACTS, *_SERVERS]
+__all__ = [*_CONTRACTS, *_PLUGIN_CONTRACTS, *_SERVERS]
 
 
 def __getattr__(name: str) -> Any:
@@ -49,6 +51,10 @@ def __getattr__(name: str) -> Any:
         from . import contracts
 
         return getattr(contracts, name)
+    if name in _PLUGIN_CONTRACTS:
+        from . import plugin_contracts
+
+        return getattr(plugin_contracts, name)
     if name in _SERVERS:
         from . import model_servers
 
@@ -57,4 +63,4 @@ def __getattr__(name: str) -> Any:
 
 
 def __dir__() -> list[str]:
-    return sorted([*globals(), *_CONTRACTS, *_SERVERS])
+    return sorted([*globals(), *_CONTRACTS, *_PLUGIN_CONTRACTS, *_SERVERS])
