@@ -66,14 +66,22 @@
     s: 'failure (agent stopped)', '0': 'failure', '.': 'not run', r: 'running', g: 'no challenger' };
   const isFail = (c) => c !== '1' && c !== '.' && c !== 'E' && c !== 'r' && c !== 'g' && c !== undefined;
 
+  const partial = (e) => e && e.n && e.n_run < e.n;
   function evalText(e) {
     if (!e) return '—';
     let t = `${e.successes}/${e.n_run}`;
-    if (e.n && e.n_run < e.n) t += ` run of ${e.n}`;
+    if (partial(e)) t += ` run of ${e.n}`;
     return t;
   }
   function evalSpan(e) {
     if (!e) return h('span', { class: 'muted' }, '—');
+    if (partial(e)) {
+      // stopped early: the cases that ran first are not a sample; say what the whole could be
+      const lo = e.successes / e.n, hi = (e.successes + e.n - e.n_run) / e.n;
+      return h('span', { class: 'ev partial', title: `${e.n - e.n_run} planned cases did not run` +
+        (e.stop ? ` (${e.stop})` : '') + '; a rate over the cases that ran first would mislead' },
+      evalText(e), ' ', h('span', { class: 'ci' }, `${pct(lo)}–${pct(hi)} if all had run`));
+    }
     return h('span', { class: 'ev' }, evalText(e), ' ', h('b', {}, pct(rate(e))), ' ',
       e.ci95 ? h('span', { class: 'ci', title: 'Wilson 95% interval' },
         `[${pct(e.ci95[0])}–${pct(e.ci95[1])}]`) : null);
@@ -141,7 +149,7 @@
       const mean = rates.length ? rates.reduce((a, b) => a + b, 0) / rates.length : null;
       const c = run.cost;
       return h('tr', { 'data-run': i },
-        h('td', {}, h('span', { class: 'swatch', style: `background:${COLORS[i % COLORS.length]}` }),
+        h('td', { class: 'nowrap' }, h('span', { class: 'swatch', style: `background:${COLORS[i % COLORS.length]}` }),
           h('b', { title: run.dir }, run.name)),
         h('td', {}, run.selector || '—'), h('td', { class: 'num' }, run.b ?? '—'),
         h('td', {}, run.state),
@@ -152,8 +160,9 @@
         h('td', {}, evalSpan(heldoutOf(run, 'champion'))),
         h('td', {}, mean === null ? '—' : `${pct(mean)} (${pct(Math.min(...rates))}–` +
           `${pct(Math.max(...rates))}, ${rates.length} node${rates.length > 1 ? 's' : ''})`),
-        h('td', { class: 'num' }, `${c.rollouts_run}`, h('span', { class: 'muted' },
-          ` +${c.rollouts_cached} cached, ${c.rollouts_saved} saved`)),
+        h('td', { class: 'num' }, `${c.rollouts_run}`, h('div', { class: 'muted small' },
+          [c.rollouts_cached ? `${c.rollouts_cached} cached` : null,
+            c.rollouts_saved ? `${c.rollouts_saved} saved early` : null].filter(Boolean).join(' · '))),
         h('td', { class: 'num' }, money(c.total_usd)));
     });
     body.append(h('table', { class: 't' },
@@ -177,7 +186,7 @@
       for (const rd of r.rounds) xmax = Math.max(xmax, rd.index);
       xmax = Math.max(xmax, r.rounds_planned || 0);
     }
-    const X = (t) => L + (W - L - R) * t / xmax;
+    const X = (t) => L + (W - L - R) * t / (xmax + 0.25);
     const Y = (p) => T + (H - T - B) * (1 - p);
     const svg = s('svg', { viewBox: `0 0 ${W} ${H}`, role: 'img',
       'aria-label': 'training success per round' });
@@ -191,7 +200,7 @@
       ax.append(s('line', { x1: X(t), x2: X(t), y1: Y(0), y2: Y(0) + 4 }),
         s('text', { x: X(t), y: Y(0) + 16, 'text-anchor': 'middle' }, t));
     }
-    ax.append(s('line', { x1: L, x2: W - R, y1: Y(0), y2: Y(0) }),
+    ax.append(s('line', { x1: L, x2: X(xmax + 0.25), y1: Y(0), y2: Y(0) }),
       s('text', { x: (L + W - R) / 2, y: H - 2, 'text-anchor': 'middle' }, 'round'));
     svg.append(ax);
     runs.forEach((run, i) => {
@@ -207,6 +216,7 @@
         if (rd.promoted && rd.challenger_eval && rd.challenger_eval.n_run) cur = rd.challenger_eval;
         pts.push([rd.index, cur]);
       }
+      pts.push([xmax + 0.25, cur]);  // the champion holds to the plot's edge
       for (let k = 0; k + 1 < pts.length; k++) {
         const [t0, e] = pts[k];
         const t1 = pts[k + 1][0];
@@ -217,7 +227,7 @@
       }
       let d = `M${X(0)},${Y(rate(be))}`;
       for (let k = 1; k < pts.length; k++) d += ` H${X(pts[k][0])} V${Y(rate(pts[k][1]))}`;
-      g.append(s('line', { x1: X(0), x2: X(xmax), y1: Y(rate(be)), y2: Y(rate(be)), stroke: col,
+      g.append(s('line', { x1: X(0), x2: X(xmax + 0.25), y1: Y(rate(be)), y2: Y(rate(be)), stroke: col,
         'stroke-dasharray': '2 4', 'stroke-width': 1 }),
       s('path', { d, fill: 'none', stroke: col, 'stroke-width': 2.2, class: 'champ-line' }));
       for (const rd of run.rounds) {
@@ -256,7 +266,8 @@
             opacity: 0.85 });
         }
         const text = `${run.name} · round ${rd.index}: ${rd.pending ? 'evaluating' : rd.decision}\n` +
-          `challenger ${short(rd.challenger)} ${evalText(e)} (${pct(rate(e))})${ciText(e)}\n` +
+          `challenger ${short(rd.challenger)} ${evalText(e)}` +
+          (partial(e) ? ' (stopped early)' : ` (${pct(rate(e))})${ciText(e)}`) + '\n' +
           `champion ${short(rd.champion)} ${evalText(rd.champion_eval)}${ciText(rd.champion_eval)}` +
           (rd.summary ? `\n${rd.summary}` : '') + (rd.reason ? `\n${rd.reason}` : '');
         hit.addEventListener('mousemove', (ev) => showTip(text, ev));
@@ -355,7 +366,8 @@
   function gridColumns(run) {
     const cols = [];
     const lab = (c, w) => (c ? `${w}-${c.slice(0, 12)}` : null);
-    if (run.baseline) cols.push({ t: 0, who: 'baseline', label: lab(run.baseline, 'train'), commit: run.baseline, head: 'base' });
+    // round 1's champion is the baseline: its own column only until round 1 has a challenger
+    if (run.baseline && !run.rounds.length) cols.push({ t: 0, who: 'baseline', label: lab(run.baseline, 'train'), commit: run.baseline, head: 'base' });
     for (const rd of run.rounds) {
       cols.push({ t: rd.index, who: 'champion', label: lab(rd.champion, 'train'), commit: rd.champion, rd });
       cols.push({ t: rd.index, who: 'challenger', label: lab(rd.challenger, 'train'), commit: rd.challenger, rd });
@@ -503,7 +515,7 @@
       const cols = hs.filter((x) => x.label).map((x) => ({ who: 'node', label: x.label, commit: x.commit,
         head: x.node === 'final champion' ? 'champ' : x.node.split(' ')[0], title: `${x.node} ${short(x.commit)}` }));
       const live = liveCells(run);
-      const wrap = h('div', { class: 'grid-wrap', style: 'margin-top:10px' });
+      const wrap = h('div', { class: 'grid-wrap wide', style: 'margin-top:10px' });
       wrap.innerHTML = gridHtml(run, cols, cases, live);
       bindGrid(wrap, run, cols, cases, live);
       body.append(wrap);
@@ -677,7 +689,7 @@
     const img = h('img', { class: 'frame ' + cls, src: cls === 'final' ? f.full : f.thumb, alt: `frame ${k}`,
       loading: cls === 'inline' ? 'lazy' : null, 'data-frame': k,
       onclick: () => showBox(p.frames, k) });
-    return h('figure', {}, img, h('figcaption', {}, cls === 'final' ? 'the last frame' : `#${k}` +
+    return h('figure', {}, img, h('figcaption', {}, cls === 'final' ? `#${k} of ${p.frames.length}` : `#${k}` +
       (f.event !== null && p.timeline[f.event] ? ` · ${Number(p.timeline[f.event].t).toFixed(1)} s` : '')));
   }
   function renderRollout(b, run, p) {
@@ -705,7 +717,9 @@
     }
     if (p.error) put(b, h('h3', {}, 'Error'), h('pre', { class: 'box' }, p.error));
     if (p.frames.length) {
-      put(b, h('h3', {}, 'Final frame'), h('div', { class: 'frames final-frame' },
+      const last = p.frames[p.final_frame];
+      const at = last.event !== null && p.timeline[last.event] ? ` (at ${Number(p.timeline[last.event].t).toFixed(1)} s)` : '';
+      put(b, h('h3', {}, `Final frame: the last one kept${at}`), h('div', { class: 'frames final-frame' },
         frameFig(p, p.frames[p.final_frame], p.final_frame, 'final')));
       put(b, h('h3', {}, `Frames the agent saw (${p.frames.length})`),
         h('div', { class: 'frames strip' }, p.frames.map((f, k) => frameFig(p, f, k, 'thumb'))));

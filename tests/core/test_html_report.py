@@ -79,9 +79,16 @@ def run_campaign(spec: Path) -> None:
     assert result.stopped is None
 
 
-@pytest.fixture(scope="module")
+_RUNS: dict[str, Path] = {}
+
+
+@pytest.fixture(scope="session")
 def quick_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
-    """One finished quickstart-sized campaign on the fakes (its run directory)."""
+    """One finished quickstart-sized campaign on the fakes (its run directory), made once for
+    this module and test_serve.py (which imports the fixture: hence the cache)."""
+    if "quick" in _RUNS:
+        yield _RUNS["quick"]
+        return
     root = tmp_path_factory.mktemp("quick")
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("HEVO_PLUGINS", "hevo.testing.plugin")
@@ -92,6 +99,7 @@ def quick_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
         harness_with_frames(root / "harness")
         run_campaign(write_spec(root))
         reset_registry()
+    _RUNS["quick"] = root / "run"
     yield root / "run"
 
 
@@ -209,7 +217,7 @@ def test_page_opens_offline_with_a_node_per_commit(static_report: Path, quick_ru
         assert "rejected" in kinds
     # every training rollout of the journal has its cell, coloured by its outcome
     rounds = [r["round"] for r in recs if r["event"] == "round"]
-    assert page.locator("#grid td.c").count() == 20 * (1 + 2 * len(rounds))
+    assert page.locator("#grid td.c").count() == 20 * 2 * len(rounds)  # champion | challenger
     shown_ok = page.locator("#grid tr.sum td").all_inner_texts()[1:]
     assert sum(int(x) for x in shown_ok if x) == sum(
         1 for r in recs if r["event"] == "rollout" and r["label"].startswith("train-")
@@ -229,7 +237,7 @@ def test_clicking_a_rollout_shows_its_frames(static_report: Path, quick_run: Pat
                                              new_page: Callable[..., Page]) -> None:
     p = new_page()
     page = p.open(static_report.as_uri())
-    # the baseline's first case (the grid's first row, first column)
+    # the baseline's first case (the grid's first row, first column: round 1's champion)
     cell = page.locator("#grid tbody tr").first.locator("td.c").first
     cell.click()
     page.wait_for_selector("#drawer-body[data-loaded='1']")
@@ -596,7 +604,7 @@ def test_page_at_campaign_scale(tmp_path: Path, new_page: Callable[..., Page]) -
     page = p.open(Path(out["path"]).as_uri())
     opened = time.monotonic() - t1
     in_page = page.evaluate("+document.body.dataset.readyMs")
-    assert page.locator("#grid td.c").count() == 100 * (1 + 2 * 30)
+    assert page.locator("#grid td.c").count() == 100 * 2 * 30
     assert page.locator("#tree .node[data-commit]").count() == 31
     page.locator("#grid tbody tr").first.locator("td.c").first.click()
     page.wait_for_function("() => document.querySelectorAll('#drawer .strip img.frame').length "
