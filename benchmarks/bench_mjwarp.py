@@ -182,7 +182,8 @@ def _drive(batch: Any, slots: list[int], cube: Any, t_from: int, t_to: int) -> N
         th.join()
 
 
-def bench_physics(bundles: Path, sizes: list[int], steps: int, device: str) -> list[dict[str, Any]]:
+def bench_physics(bundles: Path, sizes: list[int], steps: int, device: str,
+                  graph: bool = True) -> list[dict[str, Any]]:
     import numpy as np
     from hevo.plugins.simulators._mjwarp_batch import WorldBatch
     from hevo.plugins.simulators._mjwarp_bundle import load_task
@@ -192,7 +193,7 @@ def bench_physics(bundles: Path, sizes: list[int], steps: int, device: str) -> l
     out = []
     for n in sizes:
         t0 = time.perf_counter()
-        batch = WorldBatch(b, n, device, 0.05, nconmax=64, njmax=256)
+        batch = WorldBatch(b, n, device, 0.05, nconmax=64, njmax=256, graph=graph)
         build_s = time.perf_counter() - t0
         slots = [batch.acquire() for _ in range(n)]
         for w in slots:
@@ -325,6 +326,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=None, help="timed control steps per size")
     ap.add_argument("--rollouts", type=int, default=None, help="scripted rollouts per executor")
     ap.add_argument("--concurrency", type=int, default=None, help="batched rollouts at once")
+    ap.add_argument("--no-graph", action="store_true", help="step without CUDA graph capture")
     ap.add_argument("--agreement-cases", type=int, default=8)
     ap.add_argument("--agreement-steps", type=int, default=140)
     ap.add_argument("--skip", nargs="*", default=[],
@@ -370,12 +372,13 @@ def main(argv: list[str] | None = None) -> int:
             report[name] = {"failed": f"{type(e).__name__}: {e}"}
         print(f"[{name}] {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
 
-    section("physics", lambda: bench_physics(bundles, sizes, steps, args.device))
+    section("physics", lambda: bench_physics(bundles, sizes, steps, args.device,
+                                             graph=not args.no_graph))
     section("agreement", lambda: bench_agreement(bundles, args.agreement_cases,
                                                  args.agreement_steps, args.device))
     root = Path(tempfile.mkdtemp(prefix="bench-mjwarp-"))
     sim_mj = {"type": "mjwarp", "worlds": conc, "device": args.device, "tasks": ["lift"],
-              "bundle_dir": str(bundles)}
+              "bundle_dir": str(bundles), "cuda_graph": not args.no_graph}
 
     def mj() -> dict[str, Any]:
         from hevo.plugins.executors.batched import BatchedExecutor

@@ -174,7 +174,7 @@ class BatchedExecutor(Executor):
             description="Time past a rollout's limit before the driver gives it up as "
                         "time_limit (its harness and agent processes end at the limit itself).")
         start_timeout_s: float = Field(
-            600.0, ge=1, le=7200,
+            1800.0, ge=1, le=7200,
             description="How long a rollout may take to start (the worker's first one compiles "
                         "the physics kernels: minutes on a CPU) before it counts as lost.")
 
