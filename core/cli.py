@@ -8,6 +8,10 @@ import sys
 from pathlib import Path
 from typing import Any
 
+_SET_HELP = ("override a spec value, KEY.PATH=VALUE (VALUE is YAML: 5, 0.35, unconditional, "
+             "[lift, stack], {type: mutate}; B=N keeps the first N training cases); repeat it. "
+             "The campaign's name and results_dir get a suffix recording the overrides")
+
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
@@ -23,6 +27,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="held-out nodes: the final champion plus K-1 challengers over the rounds")
     r.add_argument("--live", action="store_true",
                    help="print a URL per running rollout where you can watch its GUI (read-only)")
+    r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=_SET_HELP)
 
     t = sub.add_parser("try", help="run one rollout with the live view and keep its frames")
     t.add_argument("spec", type=Path)
@@ -35,6 +40,26 @@ def _parser() -> argparse.ArgumentParser:
 
     v = sub.add_parser("validate", help="check a spec without running anything")
     v.add_argument("spec", type=Path)
+    v.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=_SET_HELP)
+
+    sw = sub.add_parser("sweep", help="run (or resume) a study: the cross product of --set "
+                        "values x --repeats seeds, each an independent campaign")
+    sw.add_argument("spec", type=Path)
+    sw.add_argument("--set", action="append", default=[], metavar="KEY=V1,V2",
+                    help="an axis: a spec value and the values to sweep (YAML each; commas "
+                    "inside [] or {} do not split); B=5,20 sweeps the training batch size")
+    sw.add_argument("--repeats", type=int, default=1,
+                    help="campaigns per cell, seeds SEED, SEED+1, ... (default 1)")
+    sw.add_argument("--parallel", "-j", type=int, default=1,
+                    help="campaigns running at once (default 1), each with its spec's executor")
+    sw.add_argument("--executor", choices=["ray"], default=None,
+                    help="ray: every campaign's rollouts on one shared Ray cluster")
+    sw.add_argument("--ray-address", default=None,
+                    help="with --executor ray: an existing cluster (default: a local one)")
+    sw.add_argument("--ray-cpus", type=int, default=None,
+                    help="logical CPUs of the local Ray cluster (default: this machine's)")
+    sw.add_argument("--out", type=Path, default=None,
+                    help="the sweep directory (default: the spec's results_dir--sweep)")
 
     s = sub.add_parser("status", help="rounds, decisions and rollouts of a run directory")
     s.add_argument("run_dir", type=Path)
@@ -61,8 +86,9 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--cases", default="heldout", help="train, heldout or TASK:SEED,...")
     e.add_argument("--out", type=Path, default=None, help="default RESULTS_DIR/eval")
 
-    rep = sub.add_parser("report", help="tables and plots of one or more run directories")
-    rep.add_argument("run_dirs", type=Path, nargs="+")
+    rep = sub.add_parser("report", help="tables and plots of one or more run directories, or "
+                         "the aggregates and figures of a sweep directory")
+    rep.add_argument("run_dirs", type=Path, nargs="+", metavar="RUN_DIR|SWEEP_DIR")
     rep.add_argument("--out", type=Path, default=None,
                      help="where to write (default: RUN_DIR/report/, or ./report for several)")
     rep.add_argument("--html", action="store_true",
@@ -126,7 +152,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
 
     from .spec import load_spec
 
-    spec = load_spec(args.spec)
+    spec = load_spec(args.spec, overrides=args.set)
     c = Console(highlight=False)
     ho = spec.heldout_set()
     c.print(f"[green]ok[/]: {args.spec} — campaign [bold]{spec.name}[/], {spec.rounds} rounds, "
@@ -134,6 +160,8 @@ def cmd_validate(args: argparse.Namespace) -> int:
             + (f", {len(ho)} held-out" if ho else "") + "; "
             + ", ".join(f"{k}={spec.section(k)['type']}" for k in
                         ("simulator", "interface", "agent", "optimizer", "selector", "executor")))
+    if args.set:
+        c.print(f"results in {spec.results_dir}")
     return 0
 
 
@@ -144,7 +172,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from .progress import RichReporter
     from .spec import load_spec
 
-    spec = load_spec(args.spec)
+    spec = load_spec(args.spec, overrides=args.set)
     console = Console(highlight=False)
     console.print(f"campaign [bold]{spec.name}[/]: {spec.rounds} rounds, B={len(spec.train_set())}"
                   f", selector {spec.selector.type}, results in {spec.results_dir}")
@@ -229,6 +257,16 @@ def cmd_init(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
+    sweeps = [d for d in args.run_dirs if (d / "sweep.json").is_file()]
+    if sweeps and not args.html:
+        from .errors import HevoError
+        from .sweep import report as sweep_report
+
+        if len(args.run_dirs) > 1:
+            raise HevoError(f"{sweeps[0]} is a sweep directory: report it alone (hevo report "
+                            "SWEEP_DIR); its campaigns are aggregated there")
+        sweep_report(args.run_dirs[0], args.out)
+        return 0
     if args.html:
         from .html_report import print_summary, write_html_report
 
@@ -238,6 +276,18 @@ def cmd_report(args: argparse.Namespace) -> int:
 
     report(args.run_dirs, args.out)
     return 0
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from .sweep import Sweep
+
+    console = Console(highlight=False, soft_wrap=True)
+    left = Sweep(args.spec, args.set, args.repeats, sweep_dir=args.out, parallel=args.parallel,
+                 executor=args.executor, ray_address=args.ray_address, ray_cpus=args.ray_cpus,
+                 say=lambda text: console.print(text, markup=False)).run()
+    return 1 if left else 0
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
@@ -327,6 +377,7 @@ _COMMANDS: dict[str, Any] = {
     "schema": cmd_schema,
     "init": cmd_init,
     "report": cmd_report,
+    "sweep": cmd_sweep,
     "serve": cmd_serve,
 }
 
