@@ -435,6 +435,8 @@
       if (!x || !x.c.label) return;
       const code = codeAt(run, x.c.label, x.i, live, cases[x.i][0]);
       if (code === '.' || code === 'g') return;
+      document.querySelectorAll('td.c.sel').forEach((e) => e.classList.remove('sel'));
+      x.td.classList.add('sel');
       openRollout(run.id, x.c.label, cases[x.i][0]);
     });
     wrap.addEventListener('mousemove', (ev) => {
@@ -721,8 +723,10 @@
       const at = last.event !== null && p.timeline[last.event] ? ` (at ${Number(p.timeline[last.event].t).toFixed(1)} s)` : '';
       put(b, h('h3', {}, `Final frame: the last one kept${at}`), h('div', { class: 'frames final-frame' },
         frameFig(p, p.frames[p.final_frame], p.final_frame, 'final')));
-      put(b, h('h3', {}, `Frames the agent saw (${p.frames.length})`),
-        h('div', { class: 'frames strip' }, p.frames.map((f, k) => frameFig(p, f, k, 'thumb'))));
+      if (p.frames.length > 1) {
+        put(b, h('h3', {}, `Frames the agent saw (${p.frames.length})`),
+          h('div', { class: 'frames strip' }, p.frames.map((f, k) => frameFig(p, f, k, 'thumb'))));
+      }
     } else put(b, h('p', { class: 'muted' }, 'no frames were kept for this rollout'));
     put(b, h('h3', {}, `Timeline (${p.timeline.length} events)`));
     const ol = h('ol', { class: 'timeline' });
