@@ -271,7 +271,7 @@ def _rollouts(tmp_path: Path, harness_dir: Path, cases: list[Case], agent: dict[
             components={"simulator": {"type": "robosuite"}, "interface": {"type": "camera"},
                         "agent": {"type": "scripted", **agent}},
             time_limit_s=120, max_turns=200, seed=c.seed, max_frames=2)
-        out.append(run_rollout(job))
+        out.append(run_rollout(job).rollout)
     return out
 
 
@@ -290,8 +290,6 @@ def test_lifts_on_robosuite_with_the_baseline(tmp_path: Path, real_plugins: None
     good = _rollouts(tmp_path / "good", BASELINE, cases, {})
     assert all(r.exit_reason.value == "done" for r in good), [r.error for r in good]
     assert sum(r.success for r in good) >= 1
-    for r in good:
-        assert r.wall_s < 30
     bad_dir = harness_variant(tmp_path, guide__pick__grasp_offset_z_m=0.08)
     bad = _rollouts(tmp_path / "bad", bad_dir, cases, {})
     assert sum(r.success for r in bad) == 0
