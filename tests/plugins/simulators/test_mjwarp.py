@@ -272,3 +272,26 @@ def test_state_frames_locate_objects(sim: Any) -> None:
                 assert np.max(np.linalg.norm(pts - centre, axis=1)) < 0.05, (cam, name)
     finally:
         sc.close()
+
+
+@needs_mjwarp
+def test_hold_keeps_an_idle_world_under_its_goal(bundles: Path) -> None:
+    import numpy as np
+
+    sim = MjwarpSimulator(MjwarpSimulator.Config(worlds=2, device="cpu", tasks=("lift",),
+                                                 bundle_dir=str(bundles), control_freq=100,
+                                                 settle_steps=0, idle="hold"))
+    try:
+        a = sim.open(Case.parse("lift:0"))
+        b = sim.open(Case.parse("lift:1"))
+        start = b.state()
+        pose = np.asarray(b.eef_pose().pos)
+        for _ in range(3):
+            a.apply((0.0, 0.0, 0.01), (0.0, 0.0, 0.0), -1.0)
+        assert not np.array_equal(b.state(), start)  # b's world stepped on with a's
+        assert np.linalg.norm(np.asarray(b.eef_pose().pos) - pose) < 2e-3  # holding its pose
+        assert b.steps == 0
+        a.close()
+        b.close()
+    finally:
+        sim.close()
