@@ -505,10 +505,11 @@ def pair_evaluations(champion: Evaluation, challenger: Evaluation) -> Pairing:
         Undecidable: a rollout of either ended in an infrastructure error.
     """
     plan = challenger.planned_cases
-    a, b = {c.key for c in champion.planned_cases}, {c.key for c in plan}
-    if a != b:
-        raise ValueError(f"champion and challenger were evaluated on different cases "
-                         f"({len(a ^ b)} differ): a selector compares the same cases")
+    if champion.planned is not challenger.planned or not plan:  # else: the loop's one plan
+        a, b = {c.key for c in champion.planned_cases}, {c.key for c in plan}
+        if a != b:
+            raise ValueError(f"champion and challenger were evaluated on different cases "
+                             f"({len(a ^ b)} differ): a selector compares the same cases")
     for ev, who in ((champion, "champion"), (challenger, "challenger")):
         bad = ev.infra_errors()
         if bad:

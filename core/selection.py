@@ -216,9 +216,14 @@ class DecisionOutcome:
 
 
 def _evaluation(commit: str, case_set: str, plan: Sequence[Case], got: Mapping[str, Rollout],
-                stop: StopReason = "complete") -> Evaluation:
-    return Evaluation(harness_commit=commit, case_set=case_set, planned=tuple(plan), stop=stop,
-                      rollouts=tuple(got[c.key] for c in plan if c.key in got))
+                stop: StopReason = "complete", keys: Sequence[str] | None = None) -> Evaluation:
+    # built from validated cases and rollouts, one rollout per planned case by construction:
+    # skip re-validating them after every block (it dominated a decision's cost)
+    ks = keys if keys is not None else [c.key for c in plan]
+    return Evaluation.model_construct(
+        harness_commit=commit, case_set=case_set,
+        planned=plan if isinstance(plan, tuple) else tuple(plan), stop=stop,
+        rollouts=tuple(got[k] for k in ks if k in got))
 
 
 def run_decision(selector: Selector, champion: Evaluation, base: Sequence[Case],
@@ -285,9 +290,15 @@ def run_decision(selector: Selector, champion: Evaluation, base: Sequence[Case],
         if on_event is not None:
             on_event(event)
 
+    keys = [c.key for c in plan]
+
     def evaluations(stop: StopReason = "complete") -> tuple[Evaluation, Evaluation]:
-        return (_evaluation(champion.harness_commit, case_set, plan, champ_got),
-                _evaluation(challenger_commit, case_set, plan, chall_got, stop))
+        planned = tuple(plan)  # one tuple for both: pair_evaluations sees the same plan at once
+        return (_evaluation(champion.harness_commit, case_set, planned, champ_got, keys=keys),
+                _evaluation(challenger_commit, case_set, planned, chall_got, stop, keys=keys))
+
+    def unrun_left() -> bool:
+        return any(k not in chall_got for k in keys)
 
     def run(cases: Sequence[Case]) -> StopReason | None:
         nonlocal blocks
@@ -298,20 +309,23 @@ def run_decision(selector: Selector, champion: Evaluation, base: Sequence[Case],
         reqs.append(BlockRequest(challenger_commit, challenger_label, tuple(cases)))
         res = run_block(reqs)
         blocks += 1
+        fresh: dict[str, list[Rollout]] = {"champion": [], "challenger": []}
         for req in reqs:
-            got = champ_got if req.label == champion_label else chall_got
+            who = "champion" if req.label == champion_label else "challenger"
+            got = champ_got if who == "champion" else chall_got
             want = {c.key for c in req.cases}
             for r in res.rollouts.get(req.label, ()):
-                if r.case.key in want:
-                    got[r.case.key] = r
+                k = r.case.key
+                if k in want:
+                    got[k] = r
+                    fresh[who].append(r)
         note({"event": "selection_block", "round": context.round if context else None,
               "cases": [c.key for c in cases], "champion_cases": [c.key for c in champ_todo],
               "stop": res.stop})
         if res.stop is not None:
             return res.stop
-        ch, cl = evaluations()
-        _check_infra(ch, "champion")
-        _check_infra(cl, "challenger")
+        for who, rs in fresh.items():
+            _check_infra_rollouts(rs, who)
         if any(c.key not in chall_got for c in cases) or any(
                 c.key not in champ_got for c in champ_todo):
             return "interrupted"  # the runner came back without them: no decision
@@ -320,22 +334,22 @@ def run_decision(selector: Selector, champion: Evaluation, base: Sequence[Case],
     def next_block() -> tuple[list[Case], bool]:
         """The unrun cases of the first block of the plan (blocks at fixed plan positions, so a
         resumed decision runs the same blocks) and whether unrun cases remain after it."""
-        first = next(i for i, c in enumerate(plan) if c.key not in chall_got)
+        first = next(i for i, k in enumerate(keys) if k not in chall_got)
         start = (first // block) * block if block < len(plan) else 0
-        chunk = [c for c in plan[start:start + block] if c.key not in chall_got]
-        more = any(c.key not in chall_got for c in plan[start + block:])
+        chunk = [c for c, k in zip(plan[start:start + block], keys[start:start + block],
+                                   strict=True) if k not in chall_got]
+        more = any(k not in chall_got for k in keys[start + block:])
         return chunk, more
 
     decision: Decision | None = None
     while True:
-        if any(c.key not in chall_got for c in plan):
+        if unrun_left():
             chunk, more = next_block()
             stop = run(chunk)
             if stop is not None:
                 ch, cl = evaluations(stop)
                 return DecisionOutcome(None, ch, cl, tuple(added), blocks, stop, events)
-            ch, cl = evaluations()
-            if more and not (early_stop and call_settled(selector, ch, cl, ctx)):
+            if more and not (early_stop and call_settled(selector, *evaluations(), ctx)):
                 continue
         ch, cl = evaluations()
         try:
@@ -356,27 +370,27 @@ def run_decision(selector: Selector, champion: Evaluation, base: Sequence[Case],
                                 f"spec allows {ctx.extra_cases_left} more")
         new = extra.get(ctx.extra_cases_used, decision.request)
         plan += new
+        keys += [c.key for c in new]
         added += new
         ctx = dataclasses.replace(ctx, extra_cases_used=ctx.extra_cases_used + len(new))
         note({"event": "selection_extra_cases", "round": ctx.round, "n": len(new),
               "cases": [c.key for c in new], "reason": decision.reason})
 
-    ch, cl = evaluations()
-    if decision.promote and cl.unrun():
+    if decision.promote and unrun_left():
         # a promoted challenger's evaluation becomes the champion's: it must be complete
-        while cl.unrun():
+        while unrun_left():
             chunk, _ = next_block()
             stop = run(chunk)
             if stop is not None:
                 ch, cl = evaluations(stop)
                 return DecisionOutcome(None, ch, cl, tuple(added), blocks, stop, events)
-            ch, cl = evaluations()
+        ch, cl = evaluations()
         again = call_decide(selector, ch, cl, ctx)
         if again.promote is not True or again.request:
             raise SelectorError(f"{selector.name}.settled() said 'promote' was settled, but on "
                                 f"the complete evaluation decide() says: {again.reason}")
         decision = again
-    stop_reason: StopReason = "settled" if cl.unrun() else "complete"
+    stop_reason: StopReason = "settled" if unrun_left() else "complete"
     ch, cl = evaluations(stop_reason)
     if stop_reason == "settled":
         decision = decision.model_copy(update={
@@ -385,7 +399,11 @@ def run_decision(selector: Selector, champion: Evaluation, base: Sequence[Case],
 
 
 def _check_infra(ev: Evaluation, who: str) -> None:
-    bad = ev.infra_errors()
+    _check_infra_rollouts(ev.rollouts, who)
+
+
+def _check_infra_rollouts(rollouts: Sequence[Rollout], who: str) -> None:
+    bad = [r for r in rollouts if r.exit_reason == ExitReason.infra_error]
     if bad:
         first = bad[0]
         raise InfraFailure(

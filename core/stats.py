@@ -326,27 +326,75 @@ def fixed_promote_probability(rule: Literal["champion_challenger", "paired_test"
     with per-case win/loss probabilities (see :func:`case_probabilities`).
 
     ``champion_challenger``: P(wins > losses) (strictly more successes on the same cases).
-    ``paired_test``: P(the exact one-sided sign test at ``alpha`` rejects).
+    ``paired_test``: P(the exact one-sided sign test at ``alpha`` rejects), with the critical
+    counts of :func:`sign_test_critical`.
     """
+    import numpy as np
+
     if rule == "unconditional":
         return 1.0
+    if rule not in ("champion_challenger", "paired_test"):
+        raise ValueError(f"no exact formula for rule {rule!r}")
     disc = p_win + p_loss
-    if disc <= 0:
+    if disc <= 0 or b <= 0:
         return 0.0
     theta = p_win / disc
-    total = 0.0
-    for d in range(b + 1):
-        pd = math.exp(_log_pmf(d, b, disc))
-        if pd < 1e-300:
+    span = 1 << max(6, (b - 1).bit_length())  # tables cached by size class, not for each b
+    tails = _promote_tails(rule, round(theta, 15), alpha if rule == "paired_test" else 0.0, span)
+    d = np.arange(b + 1)
+    lf = _log_factorials(b)
+    with np.errstate(divide="ignore"):
+        logp = (lf[b] - lf[d] - lf[b - d] + d * math.log(disc)
+                + (b - d) * (math.log1p(-disc) if disc < 1 else -np.inf))
+    pmf = np.where(d == b, disc**b, np.exp(logp)) if disc >= 1 else np.exp(logp)
+    return float(min(1.0, (pmf * tails[:b + 1]).sum()))
+
+
+@lru_cache(maxsize=8)
+def _log_factorials(n: int) -> np.ndarray:
+    import numpy as np
+
+    n = max(n, 1)
+    return np.concatenate([[0.0], np.cumsum(np.log(np.arange(1, n + 1)))])
+
+
+@lru_cache(maxsize=64)
+def _promote_tails(rule: str, theta: float, alpha: float, dmax: int) -> np.ndarray:
+    """T[d] = P(the rule promotes | d discordant cases) = P(Bin(d, theta) >= k(d))."""
+    import numpy as np
+
+    out = np.zeros(dmax + 1)
+    lf = _log_factorials(dmax)
+    crit = _critical_counts(dmax, alpha) if rule == "paired_test" else None
+    for d in range(1, dmax + 1):
+        k = d // 2 + 1 if crit is None else crit[d]
+        if k > d:
             continue
-        if rule == "champion_challenger":
-            k = d // 2 + 1  # wins > d/2
-        elif rule == "paired_test":
-            k = sign_test_critical(d, alpha) if d else d + 1
+        w = np.arange(k, d + 1)
+        logp = lf[d] - lf[w] - lf[d - w]
+        if 0 < theta < 1:
+            logp = logp + w * math.log(theta) + (d - w) * math.log1p(-theta)
+            out[d] = float(np.exp(logp).sum())
         else:
-            raise ValueError(f"no exact formula for rule {rule!r}")
-        total += pd * (1 - _binom_cdf(k - 1, d, theta)) if k <= d else 0.0
-    return min(1.0, total)
+            out[d] = 1.0 if theta >= 1 else 0.0
+    return out
+
+
+@lru_cache(maxsize=16)
+def _critical_counts(dmax: int, alpha: float) -> tuple[int, ...]:
+    """:func:`sign_test_critical` for every d up to ``dmax``, from Pascal's rows in exact
+    integer arithmetic (one pass, no rounding)."""
+    row = [1]
+    out = [1]
+    for d in range(1, dmax + 1):
+        row = [1, *(row[i] + row[i + 1] for i in range(len(row) - 1)), 1]
+        # tail(k) = sum(row[k:]) / 2^d, rounded once, exactly as binom_sf_half computes it
+        tail, k = 0, d + 1
+        while k > 0 and (tail + row[k - 1]) / 2**d <= alpha:
+            tail += row[k - 1]
+            k -= 1
+        out.append(k)
+    return tuple(out)
 
 
 # --------------------------------------------------------------------------- sequential test
