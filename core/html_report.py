@@ -88,15 +88,20 @@ def _read_json(path: Path) -> Any:
 
 def discover_runs(paths: Sequence[Path]) -> list[Path]:
     """Run directories among ``paths``: each is a run directory (it holds ``journal.jsonl``) or
-    a sweep directory, whose run directories (up to three levels down) are taken in name order."""
+    a sweep directory: the started campaigns its ``sweep.json`` lists (``hevo sweep``), in its
+    order, or else the run directories up to three levels down, in name order."""
     out: list[Path] = []
     for p in paths:
         p = Path(p)
         if (p / "journal.jsonl").is_file():
             out.append(p)
             continue
-        found = sorted({j.parent for pat in ("*/journal.jsonl", "*/*/journal.jsonl",
-                                             "*/*/*/journal.jsonl") for j in p.glob(pat)})
+        manifest = _read_json(p / "sweep.json")  # `hevo sweep`: its campaigns, in its order
+        listed = [p / str(c.get("results_dir")) for c in _list(_dict(manifest).get("campaigns"))
+                  if isinstance(c, dict) and c.get("results_dir")]
+        found = [d for d in listed if (d / "journal.jsonl").is_file()] or sorted(
+            {j.parent for pat in ("*/journal.jsonl", "*/*/journal.jsonl", "*/*/*/journal.jsonl")
+             for j in p.glob(pat)})
         if not found:
             raise HevoError(f"{p} is neither a run directory (no journal.jsonl) nor a sweep "
                             "directory (no run directories inside); fix: pass the results_dir "

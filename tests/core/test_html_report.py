@@ -483,6 +483,21 @@ def test_script_json_cannot_close_the_script() -> None:
     assert json.loads(s) == {"x": "</script><script>alert(1)</script>\u2028<!--"}
 
 
+def test_discover_a_sweep(tmp_path: Path) -> None:
+    """A sweep's manifest gives its campaigns and their order (those not started are left out);
+    without one, run directories are found up to three levels down."""
+    for rel in ("b/r0", "a/r0", "a/r1"):
+        (tmp_path / rel).mkdir(parents=True)
+        (tmp_path / rel / "journal.jsonl").write_text("")
+    manifest = {"campaigns": [{"results_dir": d} for d in ("b/r0", "a/r1", "c/r0")]}
+    (tmp_path / "sweep.json").write_text(json.dumps(manifest))
+    assert [d.relative_to(tmp_path).as_posix() for d in hr.discover_runs([tmp_path])] == \
+        ["b/r0", "a/r1"]
+    (tmp_path / "sweep.json").unlink()
+    assert [d.relative_to(tmp_path).as_posix() for d in hr.discover_runs([tmp_path])] == \
+        ["a/r0", "a/r1", "b/r0"]
+
+
 def test_not_a_run_directory(tmp_path: Path) -> None:
     res = hevo("report", tmp_path, "--html")
     assert res.returncode == 2
