@@ -535,77 +535,129 @@ def test_a_crashed_browser_is_restarted_and_the_rollout_goes_on(iface: ViserInte
 
 # --------------------------------------------------------------------------- a campaign
 
-PLUGIN = textwrap.dedent('''
-    """Registers robosuite, viser and the scripted agent unless hevo's builtins already do."""
-    from hevo.core import hookimpl
-    from hevo.plugins import builtin
+
+def _gui_pixels(img: np.ndarray) -> dict[str, float]:
+    """What only the GUI's picture has: the page's pure white background around the cloud,
+    the translucent magenta target gripper, and the grid's two greys (185 and 110)."""
+    white = (img == 255).all(-1).mean()
+    grey = ((np.abs(img.astype(int) - 185).max(-1) <= 6) |
+            (np.abs(img.astype(int) - 110).max(-1) <= 6)).mean()
+    return {"white": float(white), "magenta": float(magenta(img).sum()), "grid": float(grey)}
 
 
-    def _missing(hook, cls):
-        return [] if any(c.name == cls.name for c in hook()) else [cls]
+def test_a_campaign_with_the_viser_interface_two_workers_sharing_a_browser(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Two rounds of Champion-Challenger on real robosuite, B=2, two workers whose pages live in
+    one Chromium (the host's browser service, watched from here while the campaign runs); the
+    frames kept are the GUI's pictures and the verdicts the simulator's detector."""
+    import shutil
+    import socket
+    import tempfile
+    import threading
 
-
-    @hookimpl
-    def hevo_register_simulators():
-        from hevo.plugins.simulators.robosuite import RobosuiteSimulator
-        return _missing(builtin.hevo_register_simulators, RobosuiteSimulator)
-
-
-    @hookimpl
-    def hevo_register_interfaces():
-        from hevo.plugins.interfaces.viser import ViserInterface
-        return _missing(builtin.hevo_register_interfaces, ViserInterface)
-
-
-    @hookimpl
-    def hevo_register_agents():
-        from hevo.plugins.agents.scripted import ScriptedAgent
-        return _missing(builtin.hevo_register_agents, ScriptedAgent)
-''')
-
-
-@pytest.fixture
-def viser_plugins(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    (tmp_path / "hevo_viser_testplugins.py").write_text(PLUGIN)
-    monkeypatch.syspath_prepend(str(tmp_path))
-    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(
-        [str(tmp_path), *filter(None, [os.environ.get("PYTHONPATH")])]))
-    monkeypatch.setenv("HEVO_PLUGINS", "hevo.testing.plugin,hevo_viser_testplugins")
-
-
-def test_a_campaign_with_the_viser_interface_and_the_scripted_agent(
-        tmp_path: Path, viser_plugins: None) -> None:
     from hevo.core.campaign import Campaign
     from hevo.core.plugins import Registry
     from hevo.core.spec import load_spec
 
+    bdir = Path(tempfile.mkdtemp(prefix="hb-", dir="/tmp"))  # this test's own service
+    bdir.chmod(0o700)
+    monkeypatch.setenv("HEVO_BROWSER_DIR", str(bdir))
+    seen: list[dict[str, Any]] = []
+    done = threading.Event()
+
+    def watch() -> None:  # the service's view of its pages, while the campaign runs
+        while not done.is_set():
+            for sock_path in bdir.glob("*/ctl.sock"):
+                s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+                try:
+                    s.settimeout(10)
+                    s.connect(str(sock_path))
+                    s.sendall(b'{"op": "status"}\n')
+                    seen.append(json.loads(s.makefile("rb").readline()))
+                except (OSError, ValueError):
+                    pass
+                finally:
+                    s.close()
+            done.wait(0.2)
+
+    # the baseline harness, with a picture attached to every execute: every rollout then takes
+    # pictures, whatever the agent chooses to look at
+    tmpl = tmp_path / "template"
+    shutil.copytree(Path(__file__).resolve().parents[3] / "harnesses" / "baseline", tmpl,
+                    ignore=shutil.ignore_patterns("__pycache__", ".pytest_cache"))
+    manifest = tmpl / "harness.yaml"
+    text = manifest.read_text()
+    assert "screenshot_after_execute: false" in text
+    manifest.write_text(text.replace("screenshot_after_execute: false",
+                                     "screenshot_after_execute: true"))
     spec_file = tmp_path / "viser.yaml"
     spec_file.write_text(textwrap.dedent(f"""
-        name: viser-smoke
-        harness: {{repo: {tmp_path / 'harness'}, ref: main, init_from: baseline}}
+        name: viser-campaign
+        seed: 0
+        harness: {{repo: {tmp_path / 'harness'}, ref: main, init_from: {tmpl}}}
         simulator: {{type: robosuite, tasks: [lift]}}
         interface: {{type: viser, width: 640, height: 360, points: 20000,
                      control: {{cloud_width: 160, cloud_height: 120}}}}
         agent: {{type: scripted}}
-        optimizer: {{type: fake_opt}}
-        selector: {{type: unconditional}}
-        executor: {{type: local, workers: 1}}
-        train: {{cases: ["lift:0"]}}
-        rounds: 0
-        rollout: {{time_limit_s: 240, max_turns: 80}}
+        optimizer: {{type: mutate}}
+        selector: {{type: champion_challenger}}
+        executor: {{type: local, workers: 2}}
+        train: {{cases: ["lift:0", "lift:1"]}}
+        rounds: 2
+        rollout: {{time_limit_s: 300, max_turns: 60}}
+        protected_paths: [tests]
         results_dir: {tmp_path / 'run'}
     """))
-    reg = Registry()
-    spec = load_spec(spec_file, registry=reg)
-    Campaign(spec, reg=reg).run()
-    records = list((tmp_path / "run" / "rollouts").glob("*/*.json"))
-    assert len(records) == 1, records
-    r = json.loads(records[0].read_text())
-    assert r["exit_reason"] == "done", (r["exit_reason"], r.get("error"))
-    shots = [e for e in r["timeline"] if e.get("name") == "screenshot"]
-    assert shots and not shots[0]["is_error"], shots[:1]
-    frames = [tmp_path / "run" / f for f in r["frames"]]
-    assert frames and all(f.exists() for f in frames)
-    img = decode(frames[0].read_bytes())
-    assert img.shape == (256, 256, 3)  # the baseline harness's screenshot size
-    assert (np.abs(img.astype(int) - 255).sum(-1) > 12).mean() > 0.2, "an empty picture"
+    t = threading.Thread(target=watch, daemon=True)
+    t.start()
+    try:
+        reg = Registry()
+        spec = load_spec(spec_file, registry=reg)
+        Campaign(spec, reg=reg).run()
+    finally:
+        done.set()
+        t.join(30)
+    try:
+        # two workers, one browser: both pages open at once, in one Chromium
+        both = [st for st in seen if st.get("pages", 0) >= 2]
+        assert both, f"never two pages at once: {[st.get('pages') for st in seen][-20:]}"
+        assert all(len(st["browsers"]) == 1 for st in both), both[-1]["browsers"]
+        assert len({st["service_pid"] for st in seen}) == 1
+        assert len({b["browser_pid"] for st in seen for b in st["browsers"]
+                    if b["browser_pid"]}) == 1, "the browser was relaunched"
+        # ... and the service went with the workers
+        pids = set().union(*(st["pids"] for st in seen))
+        for _ in range(600):
+            if not any(_alive(p) for p in pids) and not list(bdir.glob("*/ctl.sock")):
+                break
+            time.sleep(0.1)
+        assert not any(_alive(p) for p in pids), "the browser outlived the campaign"
+
+        records = sorted((tmp_path / "run" / "rollouts").glob("*/*.json"))
+        rollouts = [json.loads(r.read_text()) for r in records]
+        assert len(rollouts) >= 4, records  # round 0's champion, then a challenger a round
+        assert {r["case"]["seed"] for r in rollouts} == {0, 1}
+        pictures = 0
+        for r in rollouts:
+            assert r["exit_reason"] == "done", (r["exit_reason"], r.get("error"))
+            # the detector decides: a lifted cube is a held one (the agent's claim counts not)
+            feedback = [e for e in r["timeline"]
+                        if e.get("kind") == "feedback" and e.get("name") == "execute"]
+            if r["success"]:
+                assert feedback and feedback[-1]["data"]["holding"] == "cube", feedback[-1:]
+            calls = [e for e in r["timeline"] if e.get("kind") == "tool_call"]
+            assert not any(e["is_error"] for e in calls if e["name"] in ("screenshot", "execute"))
+            frames = [tmp_path / "run" / f for f in r["frames"]]
+            assert all(f.exists() for f in frames)
+            for f in frames:
+                img = decode(f.read_bytes())
+                assert img.shape == (256, 256, 3)  # the baseline harness's size
+                px = _gui_pixels(img)
+                assert px["white"] > 0.3 and px["magenta"] >= 10 and px["grid"] > 0.002, px
+                pictures += 1
+        assert pictures >= 4, f"only {pictures} pictures kept"
+        journal = [json.loads(line) for line in
+                   (tmp_path / "run" / "journal.jsonl").read_text().splitlines()]
+        assert sum(1 for e in journal if e.get("event") == "round") >= 2
+    finally:
+        shutil.rmtree(bdir, ignore_errors=True)
