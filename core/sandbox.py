@@ -519,6 +519,7 @@ class Sandboxed:
         self.timed_out = False
         self.uid: int = os.geteuid()
         self._finished = False
+        self._done = threading.Event()
         self._lock = threading.Lock()
         self._pidfd: int | None = None
         self._status_r: int | None = None
@@ -799,7 +800,7 @@ class Sandboxed:
     def _expire(self) -> None:
         if self.proc.poll() is None:
             self.timed_out = True
-            self.kill()
+            self._kill()
 
     def poll(self) -> int | None:
         """The return code (see :class:`SandboxResult`), or None while it runs."""
@@ -820,7 +821,12 @@ class Sandboxed:
 
     def kill(self) -> None:
         """End the whole tree now (SIGKILL to the sandbox's PID 1, whose namespace then dies;
-        mode off: the reaper kills every descendant). Returns when it is gone."""
+        mode off: the reaper kills every descendant). Returns when it is gone, its writable
+        binds given back and its scratch removed (a pipe given as ``stdout`` stays open)."""
+        self._kill()
+        self._finish()
+
+    def _kill(self) -> None:
         with self._lock:
             if self.proc.poll() is not None and self._pidfd is None:
                 return
@@ -858,7 +864,7 @@ class Sandboxed:
             rc = self.proc.wait(timeout)
         except subprocess.TimeoutExpired:
             self.timed_out = True
-            self.kill()
+            self._kill()
             rc = self.proc.wait()
         self._finish()
         code, sig = self._returncode(rc)
@@ -874,21 +880,30 @@ class Sandboxed:
     def _finish(self) -> None:
         with self._lock:
             if self._finished:
-                return
-            self._finished = True
-            if self._timer is not None:
-                self._timer.cancel()
-            self._wait_namespace()
-        if self._reader is not None:
-            self._reader.join(30)
-        if self.proc.stdout is not None and self._reader is not None:
-            self.proc.stdout.close()
-        if self._status_r is not None:
-            os.close(self._status_r)
-            self._status_r = None
-        self._give_back()
-        self._release_uid()
-        shutil.rmtree(self._root, ignore_errors=True)
+                done = True
+            else:
+                done = False
+                self._finished = True
+        if done:  # another thread is finishing: its result must be complete for us too
+            self._done.wait(60)
+            return
+        try:
+            with self._lock:
+                if self._timer is not None:
+                    self._timer.cancel()
+                self._wait_namespace()
+            if self._reader is not None:
+                self._reader.join(30)
+            if self.proc.stdout is not None and self._reader is not None:
+                self.proc.stdout.close()
+            if self._status_r is not None:
+                os.close(self._status_r)
+                self._status_r = None
+            self._give_back()
+            self._release_uid()
+            shutil.rmtree(self._root, ignore_errors=True)
+        finally:
+            self._done.set()
 
     def close(self) -> None:
         """Kill it if it still runs and release everything it holds."""

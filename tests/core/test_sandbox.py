@@ -482,9 +482,15 @@ def test_nested_gives_children_their_own_namespaces(tmp_path: Path) -> None:
 def test_runs_inside_a_ray_task() -> None:
     ray = pytest.importorskip("ray")
     started_here = not ray.is_initialized()
-    if started_here:
-        ray.init(address="local", num_cpus=1, object_store_memory=80 * 2**20,
-                 include_dashboard=False, log_to_driver=False, logging_level="WARNING")
+    for attempt in range(3) if started_here else ():
+        try:
+            ray.init(address="local", num_cpus=1, object_store_memory=80 * 2**20,
+                     include_dashboard=False, log_to_driver=False, logging_level="WARNING")
+            break
+        except Exception as e:  # Ray gives its raylet 30 s (hard-coded) to register
+            ray.shutdown()
+            if "timed out during startup" not in str(e) or attempt == 2:
+                raise
     try:
         @ray.remote
         def step() -> tuple[int, str, str]:
