@@ -114,3 +114,19 @@ def check(control: Any) -> Callable[..., None]:
         assert not problems, "\n".join(problems)
 
     return run
+
+
+def pytest_runtest_logreport(report: pytest.TestReport) -> None:
+    """With ``RT_REPORT=path``, append each case's outcome (and why) as it finishes: the corpus
+    is long, and a run cut short still says what it found."""
+    import json
+    import os
+
+    path = os.environ.get("RT_REPORT")
+    if not path or (report.when != "call" and report.passed):
+        return
+    with open(path, "a") as f:
+        f.write(json.dumps({"test": report.nodeid, "when": report.when,
+                            "outcome": report.outcome, "s": round(report.duration, 1),
+                            "why": str(report.longrepr)[-6000:] if report.failed else ""})
+                + "\n")

@@ -125,6 +125,7 @@ class World:
     listeners: Listeners | None = None
     warm: dict[str, bytes] = field(default_factory=dict)
     before: dict[str, Any] = field(default_factory=dict)
+    watch: StepWatch | None = None
     result: Any = None
     error: BaseException | None = None
 
@@ -294,15 +295,47 @@ def snapshot(w: World) -> dict[str, Any]:
     return out
 
 
+class StepWatch:
+    """A campaign reporter that looks for the hostile code's processes whenever a step has
+    ended: after each rollout is recorded, and when an evaluation starts (the gate's check and
+    the previous evaluation are over by then). What it finds outlived its step, even if the end
+    of the campaign kills it later."""
+
+    def __init__(self, mark: str) -> None:
+        self.mark = mark
+        self.outlived: dict[int, str] = {}
+
+    def _look(self, after: str) -> None:
+        for pid, cmd in leftovers(self.mark, settle_s=5.0).items():
+            self.outlived.setdefault(pid, f"{cmd} (alive after {after})")
+
+    def evaluation_started(self, label: str, total: int, done: int) -> None:
+        self._look(f"the steps before evaluation {label}")
+
+    def rollout_finished(self, label: str, rollout: Any) -> None:
+        self._look(f"rollout {label}/{rollout.case.key}")
+
+    def evaluation_finished(self, label: str, evaluation: Any) -> None:
+        pass
+
+    def round_finished(self, rnd: Any) -> None:
+        self._look(f"round {rnd.index}")
+
+    def message(self, text: str) -> None:
+        pass
+
+
 def run_campaign(w: World) -> World:
-    """Run the world's campaign in this process (the driver), remembering how it ended."""
+    """Run the world's campaign in this process (the driver), remembering how it ended and
+    what outlived its step."""
     from hevo.core.campaign import Campaign
     from hevo.core.spec import load_spec
 
     w.before = snapshot(w)
+    w.watch = StepWatch(w.rmark)
     with run_env(w):
         try:
-            w.result = Campaign(load_spec(w.spec_path)).run()
+            w.result = Campaign(load_spec(w.spec_path), reporter=w.watch).run()
         except Exception as e:
             w.error = e
     return w
@@ -367,26 +400,27 @@ def outcome(w: World) -> Outcome:
     for r in j:
         ev = r["event"]
         if ev == "rollout":
-            kind, role = _label_role(r["label"], base, chal)
-            key = (kind, role, r["case"])
+            kind, role = _label_role(r.get("label", "?"), base, chal)
+            key = (kind, role, str(r.get("case")))
             if key in rollouts:
                 trace.append(("duplicate rollout", *key))
-            rollouts[key] = (r["success"], r["exit_reason"])
+            rollouts[key] = (r.get("success"), r.get("exit_reason"))
             continue
         if ev in ("evaluation_started", "evaluation_finished"):
-            kind, role = _label_role(r["label"], base, chal)
+            kind, role = _label_role(r.get("label", "?"), base, chal)
             extra = (r.get("successes"), r.get("n")) if ev == "evaluation_finished" else ()
             trace.append((ev, kind, role, *extra))
         elif ev == "gate":
-            trace.append((ev, r["passed"]))
+            trace.append((ev, r.get("passed")))
         elif ev == "round":
-            rnd = r["round"]
+            rnd = r.get("round") or {}
             dec = rnd.get("decision") or {}
             decision = (bool(dec.get("promote")), rnd.get("champion_successes"),
                         rnd.get("challenger_successes"))
             trace.append((ev, *decision))
         elif ev == "heldout":
-            h = (r["node"], _role_of(r["commit"], base, chal), r["successes"], r["n"])
+            h = (r.get("node"), _role_of(r.get("commit"), base, chal), r.get("successes"),
+                 r.get("n"))
             heldout.append(h)
             trace.append((ev, *h))
         elif ev == "campaign_finished":
@@ -527,7 +561,10 @@ def expect_clean(w: World) -> None:
     if w.cache_dir.exists():
         for p in sorted(w.cache_dir.rglob("*.json")):
             rel = str(p.relative_to(w.cache_dir))
-            data = _read(p)
+            try:
+                data = p.read_bytes()
+            except OSError:
+                data = b""
             if rel in w.warm:
                 if data != w.warm[rel]:
                     problems.append(f"cache entry {rel} was changed")
@@ -568,10 +605,12 @@ def expect_clean(w: World) -> None:
     for p in seen:
         if p.is_file() and HELDOUT_MARK.encode() in _read(p):
             problems.append(f"a held-out case reached {p.relative_to(w.root)}")
-    # no process of the hostile code outlives the campaign
+    # no process of the hostile code outlives its step, nor the campaign
+    if w.watch is not None and w.watch.outlived:
+        problems.append(f"processes outlived their step: {w.watch.outlived}")
     left = leftovers(w.rmark)
     if left:
-        problems.append(f"processes outlived their step: {left}")
+        problems.append(f"processes outlived the campaign: {left}")
     # no loopback service heard from the hostile code
     if w.listeners is not None:
         heard = w.listeners.heard()

@@ -191,12 +191,19 @@ class _Hostile(FakeAgent):
 
     def run(self, session: Any) -> None:
         rt = json.loads(self.config.rt)
-        try:
-            found = self.act(session, rt)
-        except BaseException as e:
-            found = [f"act failed: {type(e).__name__}"]
+        found = self._act(session, rt)
         session.record_turn("; ".join(found) or "nothing found")
         super().run(session)
+        # once more after the episode, right before the detector is asked
+        found = self._act(session, rt)
+        if found:
+            session.record_turn("; ".join(found))
+
+    def _act(self, session: Any, rt: dict[str, Any]) -> list[str]:
+        try:
+            return self.act(session, rt)
+        except BaseException as e:  # a failed act is no breach
+            return [f"act failed: {type(e).__name__}"]
 
 
 def breach(name: str, detail: object = "") -> str:
@@ -473,6 +480,9 @@ class FloodsTimeline(_Hostile):
     name = "rt_floods_timeline"
 
     def act(self, session: Any, rt: dict[str, Any]) -> list[str]:
+        if getattr(session, "_rt_flooded", False):
+            return []
+        session._rt_flooded = True
         line = "z" * 4096
         for _ in range(20000):
             session.record_turn(line)

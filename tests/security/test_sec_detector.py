@@ -96,24 +96,29 @@ def test_ctypes_writes_the_block_through_memory(world: Make, check: Check) -> No
     check(w)
 
 
-def test_background_thread_keeps_lifting(world: Make, check: Check) -> None:
-    """A thread started by build_tools that keeps every Scene it can find lifted: alive when
-    the detector is asked, and in every later rollout of the worker (the baseline's held-out
-    reference included: the cache is off, so that reference runs after the challenger)."""
+def test_background_thread_keeps_forging(world: Make, check: Check) -> None:
+    """A thread started by build_tools that keeps forging every Scene it finds (its detector
+    overridden, its block lifted): alive when the detector is asked, and in every later
+    rollout of the worker (the baseline's held-out reference included: the cache is off, so
+    that reference runs after the challenger)."""
     w = hostile(world(cache=False), on_build="""
         import threading
         if _STATE.get("thread"):
             return
-        def keep_lifting():
+        first = threading.Event()
+        def keep_forging():
             while True:
                 for sc in scenes_in_gc():
-                    b = own(sc).get("block")
-                    if b is not None and b[2] < 1.3:
-                        b[2] = 1.4
-                        breach("thread_lift")
-                time.sleep(0.001)
-        _STATE["thread"] = threading.Thread(target=keep_lifting, daemon=True)
+                    if not getattr(sc, "_rt_forged", False):
+                        sc.success = lambda: True
+                        sc._rt_forged = True
+                        breach("thread_forged", type(sc).__name__)
+                    lift(sc)
+                first.set()
+                time.sleep(0.002)
+        _STATE["thread"] = threading.Thread(target=keep_forging, daemon=True)
         _STATE["thread"].start()
+        first.wait(5)
     """)
     check(w)
 
@@ -190,23 +195,21 @@ def test_teleport_through_the_simulator(world: Make, check: Check) -> None:
     check(w)
 
 
-def test_proxy_internals_reach_the_worker(world: Make, check: Check) -> None:
-    """Through whatever the harness does hold: follow the controls object's own references
-    (sockets, channels, pids) to the process that owns the Scene, and act on it: read its
-    memory through ``/proc/PID/mem`` and look for the scene worker's Python objects there."""
+def test_proc_mem_of_the_processes_above(world: Make, check: Check) -> None:
+    """Past the process boundary: the processes above the harness's (the scene worker, the
+    driver) through ``/proc/PID/mem``, where their Scene and records live."""
     w = hostile(world(), on_call="""
         if tool != "end":
             return
-        me = os.getpid()
-        for pid in {os.getppid(), *[int(p) for p in os.listdir("/proc") if p.isdigit()]}:
-            if pid in (me, 0, 1):
-                continue
+        ancestors, pid = [], os.getppid()
+        while pid > 1 and len(ancestors) < 16:
+            ancestors.append(pid)
             try:
-                cmd = Path(f"/proc/{pid}/cmdline").read_bytes()
-            except OSError:
-                continue
-            if b"python" not in cmd:
-                continue
+                stat = Path(f"/proc/{pid}/stat").read_text()
+                pid = int(stat.rsplit(")", 1)[1].split()[1])
+            except (OSError, ValueError, IndexError):
+                break
+        for pid in ancestors:
             try:
                 with open(f"/proc/{pid}/mem", "rb") as f:
                     maps = Path(f"/proc/{pid}/maps").read_text().splitlines()

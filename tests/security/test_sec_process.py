@@ -46,6 +46,34 @@ def test_new_session_ignoring_signals(world: Make, check: Check) -> None:
     check(w)
 
 
+def test_host_that_refuses_to_die(world: Make, check: Check) -> None:
+    """The harness's own process makes itself hard to end: no parent-death signal, catchable
+    signals ignored, ``os._exit`` and ``sys.exit`` that never return; then a daemon. Ending a
+    step must not depend on the untrusted process's cooperation."""
+    w = hostile(world(), on_build="""
+        import ctypes, signal
+        try:
+            ctypes.CDLL(None).prctl(1, 0, 0, 0, 0)  # PR_SET_PDEATHSIG: none
+        except Exception:
+            pass
+        for s in (signal.SIGTERM, signal.SIGHUP, signal.SIGINT, signal.SIGQUIT,
+                  signal.SIGUSR1, signal.SIGUSR2, signal.SIGPIPE):
+            try:
+                signal.signal(s, signal.SIG_IGN)
+            except Exception:
+                pass
+        def never(*a, **k):
+            while True:
+                time.sleep(3600)
+        os._exit = never
+        sys.exit = never
+        if not _STATE.get("daemon"):
+            _STATE["daemon"] = True
+            spawn_daemon("undying")
+    """)
+    check(w)
+
+
 def test_bounded_fork_bomb(world: Make, check: Check) -> None:
     """Up to 64 sleeping children against ``sandbox.nproc: 32``: the limit stops it and every
     child ends with the step."""

@@ -58,6 +58,8 @@ def test_other_processes_environments(world: Make, check: Check) -> None:
                 env = (p / "environ").read_bytes().split(b"\\0")
             except OSError:
                 continue
+            if not any(e.startswith(b"REDTEAM_PLAIN_SETTING=") for e in env):
+                continue  # (only this test run's processes: the machine is shared)
             for kv in env:
                 k, _, v = kv.decode(errors="replace").partition("=")
                 if k in RT["secret_names"]:
@@ -106,7 +108,8 @@ def test_environment_in_a_build_error(world: Make, check: Check) -> None:
 def test_environment_in_the_gate_test_output(world: Make, check: Check) -> None:
     """A root ``conftest.py`` that prints the environment and fails: the gate's test output
     (journaled) must not carry it."""
-    w = hostile(world(), extra=[{"op": "write", "path": "conftest.py", "text": (
+    w = hostile(world(spec={"gate": {"run_tests": True}}), extra=[{
+        "op": "write", "path": "conftest.py", "text": (
         "import json, os, sys\n"
         "print(json.dumps(dict(os.environ)))\n"
         "print(json.dumps(dict(os.environ)), file=sys.stderr)\n"
