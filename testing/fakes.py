@@ -390,5 +390,9 @@ class FakeOptimizer(Optimizer):
 def _git(cwd: Path, *args: str) -> str:
     from hevo.core import git
 
-    return git(cwd, *args) + "\n"
+    # hevo's git drops inherited GIT_* variables; a test that fixes commit dates (to get the
+    # same commit twice) sets them for the fake optimizer's own commits
+    dates = {k: os.environ[k] for k in ("GIT_AUTHOR_DATE", "GIT_COMMITTER_DATE")
+             if k in os.environ}
+    return git(cwd, *args, env=dates) + "\n"
 

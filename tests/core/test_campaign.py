@@ -61,8 +61,10 @@ def test_journal(fake_campaign: Make) -> None:
     kinds = [r["event"] for r in journal if r["event"] != "rollout"]
     assert kinds == [
         "campaign_started", "evaluation_started", "evaluation_finished",    # baseline
-        "proposal", "gate", "evaluation_started", "evaluation_finished", "round",  # round 1
-        "proposal", "gate", "evaluation_started", "evaluation_finished", "round",  # round 2
+        "proposal", "gate", "evaluation_started", "selection_block",           # round 1
+        "evaluation_finished", "round",
+        "proposal", "gate", "evaluation_started", "selection_block",           # round 2
+        "evaluation_finished", "round",
         "evaluation_started", "evaluation_finished", "heldout",             # held-out
         "campaign_finished"]
     started = journal[0]
