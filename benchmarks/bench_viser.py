@@ -1,29 +1,50 @@
-"""Benchmark of the viser interface: screenshot latency through MCP, first screenshot of a
-rollout, memory per worker, idle CPU of the browser.
+"""Benchmark of the viser interface, the new path against the old in the same run: screenshot
+latency through MCP after a target move and after an execute, and memory per concurrent rollout
+with 8 rollouts on one host.
 
 Real robosuite (Lift), the real interface with Debian's Chromium, the baseline harness's tools
 served by :class:`hevo.core.mcp.ToolBridge` over streamable HTTP, and the MCP SDK's client on
 another thread; the rollout thread pumps the calls, as in a rollout process.
 
-    .venv/bin/python benchmarks/bench_viser.py                  # 1280x720, 50k points
-    .venv/bin/python benchmarks/bench_viser.py --shots 30 --ack-frames 1
+    .venv/bin/python benchmarks/bench_viser.py --json /tmp/viser.json          # latency
+    .venv/bin/python benchmarks/bench_viser.py --memory-rollouts 8 --shots 0   # memory, 8 rollouts
 
-Each measured screenshot follows a scene update (the target moves, or an execute refreshes the
-point cloud), so the page has to draw a new frame before the picture. The machine's load average
-is printed with the numbers: the 2 cores here are shared.
+**Old path**: the interface as it was at ``--baseline-rev`` (its ``plugins/interfaces`` files,
+read from git into a scratch package and imported beside the new one: a Chromium of its own,
+viser's render loop, every depth camera's points). Both run in this process, each on its own
+robosuite environment, their calls interleaved so that the machine's load (2 shared cores) falls
+on both alike; compare the ratios, and read the load average printed with them.
+
+Each measured screenshot follows a scene update, as a model's turn leaves it: a pause
+(``--think-s``), the update (a target move, or an ``execute`` that refreshes the point cloud),
+then at once the screenshot. ``..._after_execute_think`` puts the pause between the execute and
+the screenshot instead (a model reads the execute's result before it asks for a picture).
+
+Memory (``--memory-rollouts N``): N worker processes, each a robosuite environment and the
+interface with a rollout open (pictures taken), all at once on this host; each process's PSS
+(``/proc/PID/smaps_rollup``: private pages plus its share of shared ones) plus the browser's
+(the host's service: its Playwright and Chromium, all N pages), divided by N.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import importlib
 import json
 import os
 import statistics
+import subprocess
+import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
 from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+OLD_FILES = ("__init__.py", "_browser.py", "_geometry.py", "_viser_scene.py", "camera.py",
+             "viser.py")
 
 
 def _pct(xs: list[float], q: float) -> float:
@@ -31,24 +52,45 @@ def _pct(xs: list[float], q: float) -> float:
     return xs[min(len(xs) - 1, round(q * (len(xs) - 1)))]
 
 
-def _cpu_ticks(pids: list[int]) -> int:
-    total = 0
-    for p in pids:
-        try:
-            with open(f"/proc/{p}/stat") as f:
-                parts = f.read().rsplit(")", 1)[1].split()
-            total += int(parts[11]) + int(parts[12])
-        except OSError:
-            pass
-    return total
+def _med(xs: list[float]) -> float | None:
+    return round(statistics.median(xs), 1) if xs else None
+
+
+def _pss(pid: int) -> int:
+    try:
+        with open(f"/proc/{pid}/smaps_rollup") as f:
+            for line in f:
+                if line.startswith("Pss:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return 0
+
+
+_OLD: dict[str, Path] = {}
+
+
+def old_interface_module(rev: str) -> Any:
+    """``hevo.plugins.interfaces`` as it was at ``rev``, importable as ``hevo_old_viser`` (its
+    folder is put on ``sys.path``; :data:`_OLD` remembers it for worker processes)."""
+    if rev not in _OLD:
+        pkg = Path(tempfile.mkdtemp(prefix="hevo-old-viser-")) / "hevo_old_viser"
+        pkg.mkdir()
+        for name in OLD_FILES:
+            src = subprocess.run(["git", "-C", str(ROOT), "show",
+                                  f"{rev}:plugins/interfaces/{name}"],
+                                 capture_output=True, check=True).stdout
+            (pkg / name).write_bytes(src)
+        _OLD[rev] = pkg.parent
+        sys.path.insert(0, str(pkg.parent))
+    return importlib.import_module("hevo_old_viser.viser")
 
 
 def _session(controls: Any, width: int, height: int) -> Any:
     from hevo.core import AgentSession
     from hevo.core.harness import LoadedHarness
 
-    root = Path(__file__).resolve().parents[1] / "harnesses" / "baseline"
-    h = LoadedHarness(root)
+    h = LoadedHarness(ROOT / "harnesses" / "baseline")
     params = {**h.manifest.params, "screenshot_width": width, "screenshot_height": height}
     box = h.module.build_tools(controls, params)
     return AgentSession(toolbox=box, system_prompt=h.prompt, instruction=controls.instruction,
@@ -60,22 +102,25 @@ class McpClient:
     """The SDK's client in one task on its own thread; ``call`` blocks while the caller pumps
     the bridge (the rollout thread executes the tools)."""
 
-    def __init__(self, url: str) -> None:
+    def __init__(self, url: str, token: str) -> None:
         import concurrent.futures
 
+        self.token = token
         self.loop = asyncio.new_event_loop()
         self.thread = threading.Thread(target=self.loop.run_forever, daemon=True)
         self.thread.start()
         self._ready: concurrent.futures.Future[None] = concurrent.futures.Future()
         self._queue: asyncio.Queue[Any] | None = None
         self._task = asyncio.run_coroutine_threadsafe(self._main(url), self.loop)
-        self._ready.result(60)
+        self._ready.result(120)
 
     async def _main(self, url: str) -> None:
         import mcp
+        from mcp.client.streamable_http import create_mcp_http_client, streamable_http_client
 
         self._queue = asyncio.Queue()
-        async with mcp.Client(url) as client:
+        http = create_mcp_http_client(headers={"Authorization": f"Bearer {self.token}"})
+        async with mcp.Client(streamable_http_client(url, http_client=http)) as client:
             self._ready.set_result(None)
             while True:
                 item = await self._queue.get()
@@ -105,164 +150,258 @@ class McpClient:
         self.loop.call_soon_threadsafe(self.loop.stop)
 
 
+class Arm:
+    """One interface (old or new) with a rollout open on its own robosuite environment, its
+    baseline tools served over MCP."""
+
+    def __init__(self, name: str, iface: Any, sim: Any, case: Any, width: int, height: int
+                 ) -> None:
+        from hevo.core.mcp import ToolBridge
+
+        self.name = name
+        self.iface = iface
+        self.sim = sim
+        t = time.perf_counter()
+        self.controls = iface.open(sim.open(case))
+        self.bridge = ToolBridge(_session(self.controls, width, height))
+        self.client = McpClient(self.bridge.serve_http(), self.bridge.token)
+        self.call("screenshot", {})
+        self.first_s = time.perf_counter() - t
+        self.move: list[float] = []
+        self.execute: list[float] = []
+        self.execute_think: list[float] = []
+        self.execute_calls: list[float] = []  # the execute calls themselves
+        self.sizes: list[int] = []
+        self.sign = 1.0
+
+    def call(self, name: str, args: dict[str, Any]) -> tuple[Any, float]:
+        res, dt = self.client.call(self.bridge, name, args)
+        if res.is_error:
+            raise RuntimeError(f"{self.name} {name}: {res.content[0].text}")
+        return res, dt * 1000
+
+    def shot(self, into: list[float]) -> None:
+        res, ms = self.call("screenshot", {})
+        img = [c for c in res.content if getattr(c, "type", "") == "image"]
+        assert img, "no image content"
+        self.sizes.append(len(img[0].data) * 3 // 4)
+        into.append(ms)
+
+    def step(self, kind: str, think_s: float) -> None:
+        if kind == "move":
+            time.sleep(think_s)
+            self.sign = -self.sign
+            self.call("move_target", {"dx": 0.02 * self.sign, "dy": 0.01})
+            self.shot(self.move)
+        elif kind == "execute":
+            time.sleep(think_s)
+            self.call("move_target", {"dx": 0.02 * self.sign, "dz": -0.01})
+            self.execute_calls.append(self.call("execute", {})[1])
+            self.shot(self.execute)
+        else:  # execute, the model's turn, then the picture
+            self.call("move_target", {"dx": -0.02 * self.sign, "dz": 0.01})
+            self.execute_calls.append(self.call("execute", {})[1])
+            time.sleep(think_s)
+            self.shot(self.execute_think)
+
+    def close(self) -> None:
+        self.client.close()
+        self.bridge.stop()
+        self.controls.close()
+        self.iface.close()
+        self.sim.close()
+
+    def summary(self) -> dict[str, Any]:
+        return {"mcp_screenshot_after_move_ms_median": _med(self.move),
+                "mcp_screenshot_after_move_ms_p90": round(_pct(self.move, 0.9), 1)
+                if self.move else None,
+                "mcp_screenshot_after_execute_ms_median": _med(self.execute),
+                "mcp_screenshot_after_execute_think_ms_median": _med(self.execute_think),
+                # the execute call itself: the new path renders the cloud's frames in it
+                "mcp_execute_ms_median": _med(self.execute_calls),
+                "first_screenshot_s": round(self.first_s, 2),
+                "image_kb_median": round(statistics.median(self.sizes) / 1024, 1)
+                if self.sizes else None, "n_move": len(self.move),
+                "n_execute": len(self.execute)}
+
+
+def latency(args: argparse.Namespace, out: dict[str, Any]) -> None:
+    from hevo.core import Case
+    from hevo.plugins.interfaces.camera import CameraInterface
+    from hevo.plugins.interfaces.viser import ViserInterface
+    from hevo.plugins.simulators.robosuite import RobosuiteSimulator
+
+    def sim() -> Any:
+        return RobosuiteSimulator(RobosuiteSimulator.Config(tasks=("lift",)))
+
+    case = Case(task="lift", seed=0)
+    arms: list[Arm] = []
+    new_cfg = ViserInterface.Config(width=args.width, height=args.height, points=args.points,
+                                    image_format=args.format)
+    arms.append(Arm("new", ViserInterface(new_cfg), sim(), case, args.width, args.height))
+    if args.baseline_rev:
+        old = old_interface_module(args.baseline_rev)
+        # as the old benchmark ran it: perception renders big enough for the asked points
+        control = old.CameraInterface.Config(cloud_width=480, cloud_height=360)
+        old_cfg = old.ViserInterface.Config(width=args.width, height=args.height,
+                                            points=args.points, image_format=args.format,
+                                            control=control)
+        arms.append(Arm("old", old.ViserInterface(old_cfg), sim(), case, args.width,
+                        args.height))
+        # and the new one with the old perception size too, so that the two differ in the
+        # interface alone
+        cfg2 = new_cfg.model_copy(update={"control": CameraInterface.Config(
+            cloud_width=480, cloud_height=360)})
+        arms.append(Arm("new_480", ViserInterface(cfg2), sim(), case, args.width, args.height))
+    plan = ["move", "move", "execute", "move", "move", "execute_think"]
+    for i in range(args.shots):
+        kind = plan[i % len(plan)]
+        for arm in (arms if i % 2 == 0 else arms[::-1]):  # neither always goes first
+            arm.step(kind, args.think_s)
+    for arm in arms:
+        out[arm.name] = arm.summary()
+        if arm.name == "new":
+            out["new"]["page_stats"] = arm.iface.agent_page().evaluate(
+                "() => Object.assign({}, window.__hevo.stats)")
+            out["new"]["prefetch_errors"] = arm.controls.prefetch_errors[-3:]
+    if "old" in out:
+        for k in ("mcp_screenshot_after_move_ms_median", "mcp_screenshot_after_execute_ms_median",
+                  "mcp_screenshot_after_execute_think_ms_median"):
+            a, b = out["new"][k], out["old"][k]
+            if a and b:
+                out[f"ratio_new_over_old_{k.removeprefix('mcp_screenshot_').removesuffix('_ms_median')}"] \
+                    = round(a / b, 3)
+    for k in ("mcp_screenshot_after_move_ms_median", "mcp_screenshot_after_execute_ms_median",
+              "mcp_screenshot_after_execute_think_ms_median"):
+        out[k] = out["new"][k]
+    for arm in arms:
+        arm.close()
+
+
+WORKER = r"""
+import json, os, sys, time
+sys.path[:0] = json.loads(os.environ["HEVO_BENCH_PATH"])
+from hevo.core import Case, Pose
+from hevo.plugins.simulators.robosuite import RobosuiteSimulator
+cfg = json.loads(sys.argv[1])
+def pss():
+    with open("/proc/self/smaps_rollup") as f:
+        for line in f:
+            if line.startswith("Pss:"):
+                return int(line.split()[1]) * 1024
+sim = RobosuiteSimulator(RobosuiteSimulator.Config(tasks=("lift",)))
+scene = sim.open(Case(task="lift", seed=int(cfg["seed"])))
+before = pss()
+if cfg["old_rev"]:
+    import importlib
+    viser = importlib.import_module("hevo_old_viser.viser")
+    iface = viser.ViserInterface(viser.ViserInterface.Config(prewarm=False))
+else:
+    from hevo.plugins.interfaces.viser import ViserInterface
+    iface = ViserInterface(ViserInterface.Config(prewarm=False))
+c = iface.open(scene)
+c.screenshot()
+p = c.robot_pose()
+c.set_target(Pose((p.pos[0] + 0.03, p.pos[1], p.pos[2] - 0.03), p.quat))
+c.screenshot()
+c.execute(max_steps=30)
+c.screenshot("front")
+br = iface._browser
+print(json.dumps({"pid": os.getpid(), "pss_sim": before, "pss": pss(),
+                  "browser_pids": br.pids() if br is not None else []}), flush=True)
+sys.stdin.readline()
+c.close()
+iface.close()
+"""
+
+
+def memory(args: argparse.Namespace, out: dict[str, Any], old: bool) -> None:
+    n = args.memory_old_rollouts if old else args.memory_rollouts
+    if n <= 0:
+        return
+    env = dict(os.environ)
+    extra = []
+    if old:
+        old_interface_module(args.baseline_rev)
+        extra = [str(_OLD[args.baseline_rev])]
+    env["HEVO_BENCH_PATH"] = json.dumps(extra)
+    procs = [subprocess.Popen([sys.executable, "-c", WORKER,
+                               json.dumps({"seed": i, "old_rev": args.baseline_rev if old
+                                           else ""})],
+                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
+             for i in range(n)]
+    try:
+        infos = []
+        for p in procs:
+            assert p.stdout is not None
+            line = p.stdout.readline()
+            if not line:
+                raise RuntimeError(f"a memory worker ended (exit code {p.wait()})")
+            infos.append(json.loads(line))
+        # everything is open at once now: measure it all together
+        workers = [_pss(i["pid"]) for i in infos]
+        sims = [i["pss_sim"] for i in infos]
+        if old:  # each worker's own Playwright driver and Chromium, below it
+            from hevo.plugins.interfaces._browser_host import descendants
+
+            browser = sum(_pss(q) for i in infos for q in descendants(i["pid"]))
+        else:  # the host's service, shared by all
+            browser_pids = sorted({q for i in infos for q in i["browser_pids"]})
+            browser = sum(_pss(q) for q in browser_pids)
+        total = sum(workers) + browser
+        key = "old" if old else "new"
+        out.setdefault(key, {})["memory"] = {
+            "rollouts": n, "worker_pss_mb_median": round(statistics.median(workers) / 2**20),
+            "worker_pss_mb_before_interface_median": round(statistics.median(sims) / 2**20),
+            "browser_pss_mb_total": round(browser / 2**20),
+            "browser_pss_mb_per_rollout": round(browser / n / 2**20),
+            "memory_mb_per_rollout": round(total / n / 2**20)}
+        if not old:
+            out["memory_mb_per_rollout"] = round(total / n / 2**20)
+    finally:
+        for p in procs:
+            if p.poll() is None and p.stdin is not None:
+                try:
+                    p.stdin.write("\n")
+                    p.stdin.flush()
+                except OSError:
+                    pass
+        for p in procs:
+            try:
+                p.wait(120)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--width", type=int, default=1280)
     ap.add_argument("--height", type=int, default=720)
     ap.add_argument("--points", type=int, default=50_000)
-    ap.add_argument("--shots", type=int, default=20, help="measured screenshots per method")
-    ap.add_argument("--ack-frames", type=int, default=1)
-    ap.add_argument("--think-s", type=float, default=0.5,
-                    help="pause before each update, as a model's turn leaves one")
-    ap.add_argument("--capture", default="canvas", choices=["canvas", "page", "get_render"])
     ap.add_argument("--format", default="png", choices=["png", "jpeg"])
-    ap.add_argument("--idle-s", type=float, default=10.0, help="idle CPU window")
-    ap.add_argument("--get-render", type=int, default=5,
-                    help="screenshots measured with capture=get_render (0: skip)")
+    ap.add_argument("--shots", type=int, default=24,
+                    help="measured screenshots per path (moves, executes, executes + pause)")
+    ap.add_argument("--think-s", type=float, default=0.5,
+                    help="pause a model's turn leaves (see the module's docstring)")
+    ap.add_argument("--baseline-rev", default="15bf8bd^",
+                    help="git revision of the old path ('' to skip it)")
+    ap.add_argument("--memory-rollouts", type=int, default=0,
+                    help="measure memory with this many concurrent rollouts (new path)")
+    ap.add_argument("--memory-old-rollouts", type=int, default=0,
+                    help="... and with this many on the old path (a Chromium each)")
     ap.add_argument("--json", type=Path, default=None, help="also write the numbers here")
     args = ap.parse_args()
 
-    from hevo.core import Case, Pose
-    from hevo.core.mcp import ToolBridge
-    from hevo.plugins.interfaces import _browser
-    from hevo.plugins.interfaces.camera import CameraInterface
-    from hevo.plugins.interfaces.viser import ViserInterface
-    from hevo.plugins.simulators.robosuite import RobosuiteSimulator
-
     load0 = os.getloadavg()
     out: dict[str, Any] = {"width": args.width, "height": args.height, "format": args.format,
-                           "ack_frames": args.ack_frames, "capture": args.capture,
-                           "think_s": args.think_s}
-    # perception renders big enough that the cloud holds the asked number of points
-    control = CameraInterface.Config(cloud_width=480, cloud_height=360)
-    cfg = ViserInterface.Config(width=args.width, height=args.height, points=args.points,
-                                ack_frames=args.ack_frames, image_format=args.format,
-                                capture=args.capture,
-                                control=control)
-    t_build = time.perf_counter()
-    iface = ViserInterface(cfg)  # prewarm: server and browser start now
-    sim = RobosuiteSimulator(RobosuiteSimulator.Config(tasks=("lift",)))
-    scene = sim.open(Case(task="lift", seed=0))
-    out["sim_open_s"] = round(time.perf_counter() - t_build, 2)
-
-    def rollout_first(seed: int) -> tuple[Any, Any, Any, Any, float]:
-        sc = scene if seed == 0 else sim.open(Case(task="lift", seed=seed))
-        t = time.perf_counter()
-        controls = iface.open(sc)
-        session = _session(controls, args.width, args.height)
-        bridge = ToolBridge(session)
-        url = bridge.serve_http()
-        client = McpClient(url)
-        res, _ = client.call(bridge, "screenshot", {})
-        assert not res.is_error, res
-        return controls, session, bridge, client, time.perf_counter() - t
-
-    controls, _, bridge, client, first = rollout_first(0)
-    out["first_screenshot_cold_s"] = round(first, 2)
-    out["first_screenshot_cold_since_build_s"] = round(time.perf_counter() - t_build, 2)
-    xyz, _ = controls.point_cloud(args.points)
-    out["points"] = len(xyz)
-
-    # screenshot after a scene update, through MCP
-    lat: list[float] = []
-    lat_move: list[float] = []
-    lat_exec: list[float] = []
-    acks: list[float] = []
-    caps: list[float] = []
-    sizes: list[int] = []
-    br = _browser.shared()
-    pids = br.pids() if br is not None else []
-    hz = os.sysconf("SC_CLK_TCK")
-    cpu_browser = 0
-    cpu_self = 0.0
-    for i in range(args.shots):
-        time.sleep(args.think_s)  # the model's turn: the previous picture's frames settle
-        b0, s0 = _cpu_ticks(pids), time.process_time()
-        if i % 4 == 3:
-            res, _ = client.call(bridge, "execute", {})  # point cloud refreshed
-        else:
-            res, _ = client.call(bridge, "move_target",
-                                 {"dx": 0.02 * (1 if (i // 2) % 2 else -1), "dy": 0.01})
-        res, dt = client.call(bridge, "screenshot", {})
-        assert not res.is_error, res.content[0].text
-        img = [c for c in res.content if getattr(c, "type", "") == "image"]
-        assert img, "no image content"
-        sizes.append(len(img[0].data) * 3 // 4)
-        lat.append(dt * 1000)
-        (lat_exec if i % 4 == 3 else lat_move).append(dt * 1000)
-        cpu_browser += _cpu_ticks(pids) - b0
-        cpu_self += time.process_time() - s0
-        t = controls.timings[-1]
-        acks.append(t["ack_ms"])
-        caps.append(t["capture_ms"])
-    out["mcp_screenshot_ms"] = {"median": round(statistics.median(lat), 1),
-                                "p90": round(_pct(lat, 0.9), 1), "min": round(min(lat), 1),
-                                "max": round(max(lat), 1), "n": len(lat)}
-    out["mcp_screenshot_after_move_ms_median"] = round(statistics.median(lat_move), 1)
-    out["mcp_screenshot_after_execute_ms_median"] = (
-        round(statistics.median(lat_exec), 1) if lat_exec else None)
-    out["ack_ms_median"] = round(statistics.median(acks), 1)
-    out["capture_ms_median"] = round(statistics.median(caps), 1)
-    out["image_kb_median"] = round(statistics.median(sizes) / 1024, 1)
-    # CPU spent per update + screenshot: what the latency would be bounded by on idle cores
-    out["cpu_ms_per_screenshot"] = {
-        "browser": round(1000 * cpu_browser / hz / args.shots, 1),
-        "worker": round(1000 * cpu_self / args.shots, 1)}
-
-    # no update in between: the floor of the method
-    idle_lat = []
-    for _ in range(5):
-        _, dt = client.call(bridge, "screenshot", {})
-        idle_lat.append(dt * 1000)
-    out["mcp_screenshot_no_update_ms_median"] = round(statistics.median(idle_lat), 1)
-
-    # a text tool round trip through the bridge, for scale
-    txt = [client.call(bridge, "get_state", {})[1] * 1000 for _ in range(10)]
-    out["mcp_text_tool_ms_median"] = round(statistics.median(txt), 2)
-
-    # memory of the worker: this process plus the browser's processes
-    mem = iface.memory_bytes()
-    out["memory_mb"] = {"process": round(mem["process"] / 2**20), "browser":
-                        round(mem["browser"] / 2**20),
-                        "total": round((mem["process"] + mem["browser"]) / 2**20)}
-
-    # idle CPU: what the page costs between screenshots
-    c0, w0 = _cpu_ticks(pids), time.perf_counter()
-    time.sleep(args.idle_s)
-    c1, w1 = _cpu_ticks(pids), time.perf_counter()
-    out["browser_idle_cpu_pct"] = round(100 * (c1 - c0) / hz / (w1 - w0), 1)
-
-    client.close()
-    bridge.stop()
-    controls.close()
-
-    # a later rollout in the same worker: browser and page are reused
-    controls, _, bridge, client, first = rollout_first(1)
-    out["first_screenshot_warm_s"] = round(first, 2)
-    client.close()
-    bridge.stop()
-    controls.close()
-
-    if args.get_render > 0:
-        gr_iface = ViserInterface(cfg.model_copy(update={"capture": "get_render",
-                                                         "prewarm": False}))
-        sc = sim.open(Case(task="lift", seed=2))
-        gc = gr_iface.open(sc)
-        gc.screenshot()
-        gl = []
-        for i in range(args.get_render):
-            p = gc.target()
-            gc.set_target(Pose((p.pos[0] + 0.02 * (-1) ** i, p.pos[1], p.pos[2]), p.quat))
-            t = time.perf_counter()
-            gc.screenshot()
-            gl.append((time.perf_counter() - t) * 1000)
-        out["get_render_screenshot_ms_median"] = round(statistics.median(gl), 1)
-        gc.close()
-        gr_iface.close()
-
-    out["restarts"] = iface.restarts
-    iface.close()
-    sim.close()
+                           "points": args.points, "think_s": args.think_s,
+                           "baseline_rev": args.baseline_rev}
+    if args.shots > 0:
+        latency(args, out)
+    memory(args, out, old=False)
+    if args.baseline_rev:
+        memory(args, out, old=True)
     load1 = os.getloadavg()
     out["loadavg_1min"] = [round(load0[0], 2), round(load1[0], 2)]
     out["cpus"] = os.cpu_count()

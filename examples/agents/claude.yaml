@@ -1,7 +1,7 @@
 # Claude Code as the task agent and as the optimizer agent on robosuite's Lift, Stack and Square
-# with the camera interface and the shipped baseline harness.
+# with the viser interface (the paper's browser 3D GUI) and the shipped baseline harness.
 #
-#   pip install 'hevo[robosuite,mcp]'
+#   pip install 'hevo[robosuite,mcp,viser]'; apt-get install -y chromium
 #   npm install -g @anthropic-ai/claude-code@2.1.346
 #   export ANTHROPIC_API_KEY=sk-ant-...
 #   hevo run examples/agents/claude.yaml
@@ -18,7 +18,7 @@ harness:
   ref: main
   init_from: baseline
 simulator: {type: robosuite}
-interface: {type: camera}
+interface: {type: viser}            # the paper's browser GUI (docs/interfaces/viser.md)
 agent:
   type: claude
   model: claude-opus-5-5

@@ -1,8 +1,9 @@
 # Codex as the task agent and as the optimizer agent, as in the paper (GPT-5.6 Sol, the highest
 # reasoning effort, MCP tools, 30 minutes a rollout, Champion-Challenger selection), on robosuite's
-# Lift, Stack and Square with the camera interface and the shipped baseline harness.
+# Lift, Stack and Square with the viser interface (the paper's browser 3D GUI) and the shipped
+# baseline harness.
 #
-#   pip install 'hevo[robosuite,mcp]'
+#   pip install 'hevo[robosuite,mcp,viser]'; apt-get install -y chromium
 #   npm install -g @openai/codex@0.172.0
 #   export OPENAI_API_KEY=sk-...
 #   hevo run examples/agents/codex.yaml
@@ -18,7 +19,7 @@ harness:
   ref: main
   init_from: baseline
 simulator: {type: robosuite}
-interface: {type: camera}
+interface: {type: viser}            # the paper's browser GUI (docs/interfaces/viser.md)
 agent:
   type: codex
   model: gpt-5.6-sol

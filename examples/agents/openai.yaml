@@ -1,8 +1,9 @@
 # Any OpenAI-compatible chat-completions model as the task agent (here GPT-5.6 Terra on OpenAI's
 # API; see the comments to use vLLM, Ollama, LM Studio or a gateway), Codex as the optimizer, on
-# robosuite's Lift, Stack and Square with the camera interface and the shipped baseline harness.
+# robosuite's Lift, Stack and Square with the viser interface (the paper's browser 3D GUI) and the
+# shipped baseline harness.
 #
-#   pip install 'hevo[robosuite,mcp]'
+#   pip install 'hevo[robosuite,mcp,viser]'; apt-get install -y chromium
 #   npm install -g @openai/codex@0.172.0          # for the optimizer
 #   export OPENAI_API_KEY=sk-...
 #   hevo run examples/agents/openai.yaml
@@ -19,7 +20,7 @@ harness:
   ref: main
   init_from: baseline
 simulator: {type: robosuite}
-interface: {type: camera}
+interface: {type: viser}            # the paper's browser GUI (docs/interfaces/viser.md)
 agent:
   type: openai
   model: gpt-5.6-terra

@@ -5,10 +5,12 @@
 # pick-and-place, listed with their LIBERO suite and index (docs/simulators/libero.md). Seeds 0-9 of
 # a LIBERO task are its first ten fixed initial states; robosuite seeds draw the placement.
 # This campaign: B = 10, seed 0 of each training task (a subset of the B = 20 cases).
-# The paper's task agent was Codex through MCP with a 30-minute limit per rollout; this spec runs
-# the scripted agent and the mutation optimizer so it works without a model API. Swap the agent
-# and optimizer sections to run the real thing. Relative paths resolve against this file's folder.
-# Needs `pip install 'hevo[libero]'`.
+# The paper's task agent was Codex through MCP with a 30-minute limit per rollout, looking at a
+# browser 3D GUI: the viser interface here (one Chromium per host, a page per rollout; needs
+# Debian's chromium). This spec runs the scripted agent and the mutation optimizer so it works
+# without a model API. Swap the agent and optimizer sections to run the real thing. Relative
+# paths resolve against this file's folder.
+# Needs `pip install 'hevo[libero,viser]'`.
 name: paper-b10
 seed: 0
 harness:
@@ -18,7 +20,7 @@ harness:
 simulator:
   type: libero                       # serves LIBERO's tasks and, through `robosuite`, robosuite's
   robosuite: {tasks: [lift, square, stack]}
-interface: {type: camera}
+interface: {type: viser}           # the paper's browser GUI: point cloud, virtual target gripper
 agent: {type: scripted}
 optimizer: {type: mutate}
 selector: {type: champion_challenger}

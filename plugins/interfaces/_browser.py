@@ -468,8 +468,10 @@ class AgentPage(Page):
         if not self.alive:
             coro.close()
             raise BrowserCrashed("the page or its browser has gone")
+        loop = self._browser._loop
+        assert loop is not None  # a process browser has its loop while it has pages
         try:
-            return self._browser._loop.run(coro, timeout)
+            return loop.run(coro, timeout)
         except TimeoutError as e:
             self.crashed = True
             raise BrowserCrashed(f"the page did not answer within {timeout:.0f} s") from e
@@ -509,18 +511,18 @@ class AgentPage(Page):
         return base64.b64decode(self._call(capture(), 40))
 
     def crash(self) -> None:
-        try:
-            self._browser._loop.run(self._page.goto("chrome://crash", timeout=5000), 10)
-        except Exception:
-            pass
+        loop = self._browser._loop
+        if loop is not None:
+            with contextlib.suppress(Exception):
+                loop.run(self._page.goto("chrome://crash", timeout=5000), 10)
         self.crashed = True
 
     def close(self) -> None:
-        if self._browser.connected and self.generation == self._browser.generation:
-            try:
-                self._browser._loop.run(self._context.close(), 10)
-            except Exception:
-                pass
+        loop = self._browser._loop
+        if loop is not None and self._browser.connected and \
+                self.generation == self._browser.generation:
+            with contextlib.suppress(Exception):
+                loop.run(self._context.close(), 10)
         self.crashed = True
 
 
@@ -681,7 +683,7 @@ class ServiceClient:
                 proc = subprocess.Popen(
                     [sys.executable, "-m", "hevo.plugins.interfaces._browser_host",
                      "--dir", str(self.dir), "--executable", self.executable,
-                     "--args", json.dumps(list(self.args)),
+                     "--args", json.dumps([*FLAGS, *self.args]),
                      "--pages-per-browser", str(self.pages_per_browser),
                      "--max-browsers", str(self.max_browsers),
                      "--linger-s", str(self.linger_s), "--ready-fd", str(w), "--detach"],

@@ -519,7 +519,7 @@ class ViserInterface(Interface):
         self._server: Any = None
         self._stage: vs.Stage | None = None
         self._browser: _browser.Browser | None = None
-        self._page: _browser.AgentPage | None = None
+        self._page: _browser.Page | None = None
         self._agent_id: int | None = None
         self._ack_html: Any = None
         self._ack = 0
@@ -598,7 +598,7 @@ class ViserInterface(Interface):
             host = socket.gethostname()
         return f"http://{host}:{self.port}/"
 
-    def _page_ready(self) -> tuple[_browser.AgentPage, int]:
+    def _page_ready(self) -> tuple[_browser.Page, int]:
         """The agent's page, connected and identified; opened (or reopened) as needed."""
         with self._lock:
             if self._closed:
@@ -623,23 +623,23 @@ class ViserInterface(Interface):
                 (() if cfg.idle_redraw else (_browser.NO_HEARTBEAT,)) + \
                 ((_browser.APPLY_ON_ARRIVAL,) if cfg.apply_on_arrival or on_demand else ()) + \
                 ((_browser.AGENT_PAGE,) if on_demand else ())
-            page = self._browser.new_page(cfg.width, cfg.height, scripts)
+            fresh = self._browser.new_page(cfg.width, cfg.height, scripts)
             try:
-                page.goto(f"http://127.0.0.1:{self.port}/?fixedDpr=1")
-                page.add_style(HIDE_PANELS_CSS)
-                got = page.wait_for_text(_CLIENT_RE, 0, cfg.ack_timeout_s)
+                fresh.goto(f"http://127.0.0.1:{self.port}/?fixedDpr=1")
+                fresh.add_style(HIDE_PANELS_CSS)
+                got = fresh.wait_for_text(_CLIENT_RE, 0, cfg.ack_timeout_s)
             except Exception:
-                page.close()
+                fresh.close()
                 raise
             agent = int(got["groups"][0])
             self._agent_id = agent
             self._viewers.discard(agent)
             client = self._server.get_clients()[agent]
             self._ack_html = client.gui.add_html('<span style="display:none"></span>')
-            self._page = page
+            self._page = fresh
             if self.first_page_s is None:
                 self.first_page_s = time.monotonic() - t0
-            return page, agent
+            return fresh, agent
 
     def _token(self) -> str:
         """Write a fresh token into the agent's page (after every update sent so far); returns
@@ -649,7 +649,7 @@ class ViserInterface(Interface):
         self._ack_html.content = f'<span style="display:none">{token}</span>'
         return token.replace(".", r"\.")
 
-    def _draw(self, page: _browser.AgentPage, fmt: str, encode: bool
+    def _draw(self, page: _browser.Page, fmt: str, encode: bool
               ) -> tuple[bytes, dict[str, Any]]:
         cfg = self.config
         assert self._stage is not None
@@ -821,7 +821,7 @@ class ViserInterface(Interface):
             self._live = None
 
     # ------------------------------------------------------------------ tests, benchmarks
-    def agent_page(self) -> _browser.AgentPage | None:
+    def agent_page(self) -> _browser.Page | None:
         return self._page
 
     def memory_bytes(self) -> dict[str, int]:
