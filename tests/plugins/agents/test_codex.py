@@ -9,7 +9,13 @@ limit), one that fails transiently and one that fails for good.
 
 from __future__ import annotations
 
+import contextlib
+import json
 import shutil
+import threading
+import time
+import urllib.error
+import urllib.request
 from importlib.resources import files
 from pathlib import Path
 from typing import Any
@@ -188,14 +194,57 @@ def _leftovers(marker: str) -> list[str]:
     return out
 
 
+def listening_ports() -> list[int]:
+    """Loopback TCP ports listening in this thread's network namespace."""
+    out = []
+    for name in ("tcp", "tcp6"):
+        with contextlib.suppress(OSError):
+            for line in Path(f"/proc/thread-self/net/{name}").read_text().splitlines()[1:]:
+                f = line.split()
+                if f[3] == "0A":  # LISTEN
+                    out.append(int(f[1].rsplit(":", 1)[1], 16))
+    return sorted(set(out))
+
+
+def knock(srv: ResponsesServer, statuses: list[int]) -> None:
+    """Once Codex has made its first tool call, send MCP ``tools/list`` without a token to every
+    other listening port (one is the rollout's endpoint); collect the HTTP statuses."""
+    for _ in range(2400):
+        if len(srv.requests) >= 2:
+            break
+        time.sleep(0.05)
+    own = int(srv.base_url.rsplit(":", 1)[1].split("/")[0])
+    body = json.dumps({"jsonrpc": "2.0", "id": 1, "method": "tools/list"}).encode()
+    for port in listening_ports():
+        if port == own:
+            continue
+        req = urllib.request.Request(f"http://127.0.0.1:{port}/mcp", data=body, headers={
+            "content-type": "application/json", "accept": "application/json, text/event-stream"})
+        try:
+            with urllib.request.urlopen(req, timeout=10) as resp:
+                statuses.append(resp.status)
+        except urllib.error.HTTPError as e:
+            statuses.append(e.code)
+        except OSError:
+            pass
+
+
 @needs_codex
 def test_a_stalled_model_server_ends_at_the_time_limit(tmp_path: Path, fake_world: Any) -> None:
     script = [Turn(text="Locating the block.", calls=[Call("locate", {"name": "block"})]),
               Stall()]
     homes = tmp_path / "homes"
+    foreign: list[int] = []
     with loopback_only(), ResponsesServer(script) as srv:
+        # a local process that finds the rollout's MCP port while Codex waits on the model
+        intruder = threading.Thread(target=knock, args=(srv, foreign))
+        intruder.start()
         r = run_with(job(tmp_path, FAKE_HARNESS, "lift", time_limit_s=40), *fake_world,
                      agent(srv, home_dir=str(homes)))
+        intruder.join()
+    assert 401 in foreign, foreign  # refused: it had no token
+    refused = [e for e in r.timeline if e.kind == "note" and "refused" in (e.text or "")]
+    assert refused and refused[0].data["refused"] == foreign.count(401), refused
     assert r.exit_reason == ExitReason.time_limit
     # the limit holds (a loaded machine may start the CLI late: no upper bound on time)
     assert r.wall_s >= 40
