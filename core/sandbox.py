@@ -35,6 +35,8 @@ API
     ``timed_out``, ``signal``, ``limit`` (``wall_s``/``cpu_s``/``file_mb`` when the kernel says
     which limit ended it), ``wall_s``; ``ok``; ``describe()``
 ``run(argv, policy, timeout=None, input=None, pass_fds=()) -> SandboxResult``
+``SANDBOX_UID``     the uid a nested sandbox's children switch to
+``$HEVO_BWRAP``     another bubblewrap executable (default: ``bwrap`` on the system's PATH)
 
 What runs (bwrap mode)
 ----------------------
