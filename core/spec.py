@@ -110,8 +110,8 @@ class SandboxSection(_Strict):
         "bwrap", description="`bwrap`: every piece of untrusted code runs in a bubblewrap sandbox "
         "(Debian package `bubblewrap`); `off`: no sandbox, only for code you trust (hevo refuses "
         "to run without one unless this says off).")
-    memory_mb: int = Field(4096, ge=64, le=1_048_576, description="Address-space limit of a "
-                           "sandboxed process, MiB.")
+    memory_mb: int = Field(4096, ge=64, le=1_048_576, description="Private writable memory "
+                           "(RLIMIT_DATA) of a sandboxed process, MiB.")
     cpu_s: int = Field(3600, ge=1, le=604_800, description="CPU-seconds limit of a sandboxed "
                        "process.")
     file_mb: int = Field(256, ge=1, le=1_048_576, description="Largest file a sandboxed process "

@@ -97,7 +97,7 @@ def test_status(hevo_cli: Cli, fake_campaign: Callable[..., FakeCampaign]) -> No
     assert [(r["round"], r["promoted"]) for r in st["rounds"]] == [(1, True), (2, False)]
     assert st["rollouts_run"] == 4 + 2 * 4 + 2 and st["rollouts_retried"] == 0
     assert st["heldout"] == [{"node": "final champion", "commit": result.champion,
-                              "successes": 2, "n": 2}]
+                              "successes": 2, "n": 2, "n_run": 2, "ci95": [0.3424, 1.0]}]
     text = hevo_cli("status", c.run_dir)
     assert text.returncode == 0 and "finished" in text.stdout and "promoted" in text.stdout
 
