@@ -693,6 +693,7 @@ class MessagesServer(ScriptedServer):
                 "usage": {"input_tokens": uncached, "cache_read_input_tokens": usage["cached"],
                           "cache_creation_input_tokens": 0, "output_tokens": 1}}})]
         for i, b in enumerate(blocks):
+            start: dict[str, Any]
             if b["type"] == "text":
                 start = {"type": "text", "text": ""}
                 delta = {"type": "text_delta", "text": b["text"]}
