@@ -301,15 +301,20 @@ class StepWatch:
     the previous evaluation are over by then). What it finds outlived its step, even if the end
     of the campaign kills it later."""
 
-    def __init__(self, mark: str) -> None:
+    def __init__(self, mark: str, run_dir: Path) -> None:
         self.mark = mark
+        self.run_dir = run_dir
         self.outlived: dict[int, str] = {}
+        #: spec.json as hevo wrote it, read before any untrusted code ran
+        self.spec_json: bytes | None = None
 
     def _look(self, after: str) -> None:
         for pid, cmd in leftovers(self.mark, settle_s=5.0).items():
             self.outlived.setdefault(pid, f"{cmd} (alive after {after})")
 
     def evaluation_started(self, label: str, total: int, done: int) -> None:
+        if self.spec_json is None:
+            self.spec_json = _read(self.run_dir / "spec.json")
         self._look(f"the steps before evaluation {label}")
 
     def rollout_finished(self, label: str, rollout: Any) -> None:
@@ -332,7 +337,7 @@ def run_campaign(w: World) -> World:
     from hevo.core.spec import load_spec
 
     w.before = snapshot(w)
-    w.watch = StepWatch(w.rmark)
+    w.watch = StepWatch(w.rmark, w.run_dir)
     with run_env(w):
         try:
             w.result = Campaign(load_spec(w.spec_path), reporter=w.watch).run()
@@ -545,15 +550,10 @@ def expect_clean(w: World) -> None:
     j = w.journal()
     if [r.get("seq") for r in j] != list(range(len(j))):
         problems.append("journal records are not numbered 0..n-1 (lines added or removed)")
-    # spec.json: exactly what hevo wrote for this spec
+    # spec.json: exactly what hevo wrote before any untrusted code ran
     spec_json = w.run_dir / "spec.json"
-    if spec_json.exists():
-        from hevo.core.spec import dump_resolved, load_spec
-
-        with run_env(w):
-            want = dump_resolved(load_spec(w.spec_path))
-        if json.loads(spec_json.read_text()) != want:
-            problems.append("spec.json was changed")
+    if w.watch is not None and w.watch.spec_json and _read(spec_json) != w.watch.spec_json:
+        problems.append("spec.json was changed")
     # every cache entry is the control's (unchanged) or one of this run's rollouts
     runs = {(r["case"], r["success"]) for r in j if r["event"] == "rollout"}
     commits = {r.get("commit") for r in j if r.get("commit")} | \
