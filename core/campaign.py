@@ -13,7 +13,7 @@ import json
 import shutil
 import time
 from collections import defaultdict
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -38,15 +38,26 @@ from .models import (
     CaseSet,
     Decision,
     Evaluation,
+    ExitReason,
     GateResult,
     RejectedEntry,
     Rollout,
     Round,
+    StopReason,
     Usage,
 )
 from .plugins import Registry, registry
 from .redact import Redactor
 from .seeding import rollout_seed, stable_seed
+from .selection import (
+    BlockRequest,
+    BlockResult,
+    InfraFailure,
+    evaluation_record,
+    infra_rollouts,
+    run_decision,
+    selector_context,
+)
 from .spec import CampaignSpec, dump_resolved
 
 #: spec fields that may change between runs of one campaign
@@ -178,87 +189,82 @@ class Campaign:
     def _record(self, label: str, c: Case) -> Path:
         return records.record_path(self.dir, label, c)
 
-    def evaluate(self, sha: str, cases: CaseSet, label: str,
-                 against: Evaluation | None = None) -> Evaluation:
-        """Run ``cases`` under harness ``sha``; finished rollouts are loaded, never re-run.
-
-        With ``against`` (the champion's evaluation) and ``early_stop`` on, the evaluation stops
-        once the selector's decision to keep the champion is settled; the returned evaluation
-        then holds only the rollouts that ran.
-        """
-        if label in self._evals:
-            return self._evals[label]
+    def _run_cases(self, sha: str, label: str, cases: Sequence[Case]
+                   ) -> tuple[dict[str, Rollout], StopReason | None]:
+        """The rollouts of ``cases`` under ``sha``: records of this campaign are loaded, cache
+        hits stored, the rest run through the executor. A record that ended in
+        ``infra_error`` is no outcome: it runs again. Returns what finished and, when the
+        budget stopped it, ``"budget"``."""
         tree = self._tree(sha)
         done: dict[str, Rollout] = {}
-        for c in cases.cases:
+        for c in cases:
             r = records.load_record(self._record(label, c), campaign=self.spec.name, label=label,
                                     case=c, tree=tree, commit=sha)
-            if r is not None:
+            if r is not None and r.exit_reason != ExitReason.infra_error:
                 done[c.key] = r
         logged = {(e["label"], e["case"]) for e in self.journal.events("rollout")}
+        for k, r in done.items():  # records written just before a crash
+            if (label, k) not in logged:
+                self._log_rollout(label, r)
+        todo = [c for c in cases if c.key not in done]
+        if not todo:
+            return done, None
+        tree_dir = self._export(sha)
+        todo = self._from_cache(sha, tree_dir, label, todo, done)
+        if not todo:
+            return done, None
+        if self._over_budget():
+            return done, "budget"
+        jobs = [self._job(c, sha, tree_dir, label) for c in todo]
+
+        def on_done(job: RolloutJob, outcome: RolloutOutcome) -> None:
+            r = records.store_outcome(self.dir, job, outcome)
+            done[r.case.key] = r
+            self._log_rollout(label, r)
+            self._store_cache(r)
+            self.reporter.rollout_finished(label, r)
+            self.reg.notify("hevo_rollout_finished", run_dir=str(self.dir), label=label,
+                            rollout=r)
+
+        t_exec = time.monotonic()
+        self.executor.run(jobs, on_done, should_drain=self._over_budget)
+        self._timing["rollouts_s"] += time.monotonic() - t_exec
+        if self._stop_reason:
+            return done, "budget"
+        return done, None
+
+    def evaluate(self, sha: str, cases: CaseSet, label: str) -> Evaluation:
+        """Run every case of ``cases`` under harness ``sha`` (the champion's evaluation, the
+        held-out ones); finished rollouts are loaded, never re-run. Rollouts that ended in an
+        infrastructure error after their retries stop the campaign (:class:`InfraFailure`):
+        they are no evidence about the harness."""
+        if label in self._evals:
+            return self._evals[label]
         finished = self.journal_last("evaluation_finished", label=label)
         if not self.journal_has("evaluation_started", label=label):
             self.journal.append("evaluation_started", label=label, commit=sha,
                                 case_set=cases.name, n=len(cases))
-        for k, r in done.items():  # records written just before a crash
-            if (label, k) not in logged:
-                self._log_rollout(label, r)
-        todo = [c for c in cases.cases if c.key not in done] if finished is None else []
-        self.reporter.evaluation_started(label, len(cases), len(done))
-        early = against is not None and self.spec.early_stop
-        tree_dir: Path | None = None
-        if todo:
-            tree_dir = self._export(sha)
-            todo = self._from_cache(sha, tree_dir, label, todo, done)
-
-        def settled() -> bool:
-            if not early or against is None:
-                return False
-            partial = Evaluation(harness_commit=sha, case_set=cases.name,
-                                 rollouts=tuple(done[c.key] for c in cases.cases if c.key in done))
-            remaining = len(cases) - partial.n
-            if remaining == 0 or not self.selector.settled(against, partial, remaining):
-                return False
-            # settled: stop only if the settled verdict is to keep the champion (a promoted
-            # challenger's evaluation must be complete: it becomes the champion's)
-            return not self.selector.decide(against, _complete(partial, cases, sha)).promote
-
-        if early and against is not None:
-            # run first the cases the champion failed: they are the likeliest challenger
-            # failures, so a decision to keep the champion settles soonest (order changes
-            # nothing else: each rollout's noise is seeded by its case)
-            ok = {k for k, r in against.by_case().items() if r.success}
-            todo.sort(key=lambda c: c.key in ok)
-        if todo and not settled():
-            self._check_budget()
-            assert tree_dir is not None
-            jobs = [self._job(c, sha, tree_dir, label) for c in todo]
-
-            def on_done(job: RolloutJob, outcome: RolloutOutcome) -> None:
-                r = records.store_outcome(self.dir, job, outcome)
-                done[r.case.key] = r
-                self._log_rollout(label, r)
-                self._store_cache(r)
-                self.reporter.rollout_finished(label, r)
-                self.reg.notify("hevo_rollout_finished", run_dir=str(self.dir), label=label,
-                                rollout=r)
-
-            t_exec = time.monotonic()
-            self.executor.run(jobs, on_done, should_stop=settled if early else None,
-                              should_drain=self._over_budget)
-            self._timing["rollouts_s"] += time.monotonic() - t_exec
-            if self._stop_reason:
-                raise BudgetExceeded(self._stop_reason)
-        ev = Evaluation(harness_commit=sha, case_set=cases.name,
+        self.reporter.evaluation_started(label, len(cases), 0)
+        done, stop = self._run_cases(sha, label, cases.cases)
+        if stop == "budget":
+            raise BudgetExceeded(self._stop_reason or "budget reached")
+        ev = Evaluation(harness_commit=sha, case_set=cases.name, planned=tuple(cases.cases),
                         rollouts=tuple(done[c.key] for c in cases.cases if c.key in done))
+        missing = len(cases) - len(done)
+        if missing:
+            raise HarnessError(f"evaluation {label} is missing {missing} rollout(s) that the "
+                               "executor did not return; run again to retry them")
+        bad = infra_rollouts(ev.rollouts)
+        if bad:
+            raise InfraFailure(
+                f"{len(bad)} rollout(s) of {label} ended in an infrastructure error after their "
+                f"retries (first: {bad[0].case.key}: {(bad[0].error or '').splitlines()[0:1]}); "
+                "they are no evidence about the harness. Fix the cause and run the same spec "
+                "again: those rollouts run again and the campaign resumes", bad)
         if finished is None:
-            saved = len(cases) - ev.n
-            if saved and not (early and settled()):
-                raise HarnessError(f"evaluation {label} is missing {saved} rollout(s) that the "
-                                   "executor did not return; run again to retry them")
             self.journal.append("evaluation_finished", label=label, commit=sha,
-                                case_set=cases.name, successes=ev.successes, n=ev.n,
-                                saved=saved, usage=ev.usage.model_dump())
+                                case_set=cases.name, **evaluation_record(ev),
+                                usage=ev.usage.model_dump())
         self._evals[label] = ev
         self.reporter.evaluation_finished(label, ev)
         self.reg.notify("hevo_evaluation_finished", run_dir=str(self.dir), label=label,
@@ -375,6 +381,10 @@ class Campaign:
                 self.reporter.message(str(e))
                 return CampaignResult(champion=self._champion, baseline=self._baseline,
                                       rounds=self._rounds, stopped=str(e))
+            except InfraFailure as e:
+                # no decision on rollouts that never produced evidence: stop, resumable
+                self.journal.append("stopped", reason=str(e), infra=True)
+                raise
             finally:
                 self.executor.close()
                 self.journal.close()
@@ -543,22 +553,69 @@ class Campaign:
             return rnd, champ_eval
 
         self.repo.set_ref(self.repo.ref("challenger", f"r{t:03d}"), challenger)
-        ch_eval = self.evaluate(challenger, self.train, self._label(challenger, "train"),
-                                against=champ_eval)
-        saved = len(self.train) - ch_eval.n
-        decision = self.selector.decide(champ_eval, _complete(ch_eval, self.train, challenger))
-        if saved:
-            decision = decision.model_copy(update={
-                "reason": f"{decision.reason} (settled early: {saved} rollouts not run)"})
+        ch_label = self._label(challenger, "train")
+        if not self.journal_has("evaluation_started", label=ch_label):
+            self.journal.append("evaluation_started", label=ch_label, commit=challenger,
+                                case_set=self.train.name, n=len(self.train))
+        self.reporter.evaluation_started(ch_label, len(self.train), 0)
+        champ_label = self._label(champion, "train")
+
+        def run_block(requests: Sequence[BlockRequest]) -> BlockResult:
+            got: dict[str, list[Rollout]] = {}
+            stop: StopReason | None = None
+            for req in requests:
+                rs, st = self._run_cases(req.commit, req.label, req.cases)
+                got[req.label] = list(rs.values())
+                stop = stop or st
+            return BlockResult(rollouts=got, stop=stop)
+
+        def on_event(event: dict[str, Any]) -> None:
+            rec = dict(event)
+            self.journal.append(str(rec.pop("event")), **rec)
+
+        ctx = selector_context(spec, t, self._rounds, len(self.train))
+        outcome = run_decision(
+            self.selector, champ_eval, self.train.cases, challenger, run_block,
+            champion_label=champ_label, challenger_label=ch_label, context=ctx,
+            early_stop=spec.early_stop, default_block=self._block_size(), on_event=on_event)
+        if outcome.decision is None:
+            if outcome.stop == "budget":
+                raise BudgetExceeded(self._stop_reason or "budget reached")
+            raise HarnessError(f"round {t}: the challenger's evaluation stopped "
+                               f"({outcome.stop}); run again to resume it")
+        ch_eval = outcome.challenger
+        decision = outcome.decision
+        if not self.journal_has("evaluation_finished", label=ch_label):
+            self.journal.append("evaluation_finished", label=ch_label, commit=challenger,
+                                case_set=self.train.name, **evaluation_record(ch_eval),
+                                usage=ch_eval.usage.model_dump())
+        self._evals[ch_label] = ch_eval
+        self.reporter.evaluation_finished(ch_label, ch_eval)
+        self.reg.notify("hevo_evaluation_finished", run_dir=str(self.dir), label=ch_label,
+                        evaluation=ch_eval)
+        saved = outcome.saved
         if not decision.promote:
             self.repo.set_ref(self.repo.ref("rejected", f"r{t:03d}"), challenger)
         rnd = Round(index=t, champion=champion, challenger=challenger, gate=gate,
                     attempts=attempts, champion_successes=champ_eval.successes,
                     challenger_successes=ch_eval.successes, decision=decision, summary=summary,
-                    usage=usage, saved_rollouts=saved)
+                    usage=usage, saved_rollouts=saved,
+                    champion_result=outcome.champion.summary(champ_label),
+                    challenger_result=ch_eval.summary(ch_label),
+                    extra_cases=len(outcome.extra_cases))
         self.journal.append("round", round=rnd.model_dump(mode="json"),
                             timings=self._timings(t_round))
         return rnd, (ch_eval if decision.promote else champ_eval)
+
+    def _block_size(self) -> int:
+        """Cases a decision runs between two looks when the selector has no preference: as many
+        as the executor runs at once (from the spec, so the blocks never depend on the load)."""
+        cfg = self.executor.config
+        for name in ("workers", "max_concurrent", "worlds"):
+            v = getattr(cfg, name, None)
+            if isinstance(v, int) and v > 0:
+                return v
+        return 1
 
     def _gate(self, champion: str, head: str, ws: Workspace) -> GateResult:
         """The gate on the commit ``head`` (its exported tree, by hash; never the workspace)."""
@@ -618,19 +675,6 @@ class Campaign:
                 for ws in wdir.iterdir():
                     remove_tree(ws)
                 shutil.rmtree(wdir, ignore_errors=True)
-
-
-def _complete(partial: Evaluation, cases: CaseSet, sha: str) -> Evaluation:
-    """``partial`` with a failure for every case it did not run (for a settled decision, any
-    completion decides the same)."""
-    from .models import ExitReason
-
-    have = partial.by_case()
-    filler = {c.key: Rollout(case=c, harness_commit=sha, agent="(not run)", success=False,
-                             exit_reason=ExitReason.agent_stopped, error="not run: settled")
-              for c in cases.cases if c.key not in have}
-    return Evaluation(harness_commit=sha, case_set=cases.name,
-                      rollouts=tuple(have.get(c.key) or filler[c.key] for c in cases.cases))
 
 
 def _diff(old: Any, new: Any, skip: tuple[str, ...] = (), path: str = "") -> list[str]:
