@@ -135,7 +135,7 @@ def binom_sf_half(k: int, n: int) -> float:
 @lru_cache(maxsize=65536)
 def _sf_half(k: int, n: int) -> float:
     # one integer sum and one division: correctly rounded however large n is
-    return sum(math.comb(n, j) for j in range(k, n + 1)) / 2**n
+    return float(sum(math.comb(n, j) for j in range(k, n + 1)) / 2**n)
 
 
 def _log_pmf(k: int, n: int, p: float) -> float:
