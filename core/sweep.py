@@ -313,7 +313,10 @@ class Sweep:
         self.check()
         self.dir.mkdir(parents=True, exist_ok=True)
         atomic_write(self.dir / MANIFEST, json.dumps(manifest, indent=2))
-        todo = [p for p in self.planned if not _finished(p.results_dir)]
+        # one repeat of every cell before the next repeat: a sweep stopped early still covers
+        # the whole design
+        todo = sorted((p for p in self.planned if not _finished(p.results_dir)),
+                      key=lambda p: p.repeat)
         total = len(self.planned)
         self.say(f"sweep {self.dir}: {total} campaigns ({len(self.planned) // self.repeats} "
                  f"cells x {self.repeats} repeats), {total - len(todo)} finished, "
@@ -434,7 +437,15 @@ class Sweep:
             raise HevoError("the installed 'ray' executor cannot start a shared cluster "
                             "(no capacity()); fix: start one with `ray start --head` and pass "
                             "--ray-address")
-        n = capacity()  # connects: starts the local cluster
+        try:
+            n = capacity()  # connects: starts the local cluster
+        except HevoError:
+            raise
+        except Exception as e:  # Ray's own start-up errors (an overloaded machine, a port)
+            ex.close()
+            raise HevoError(f"could not start a local Ray cluster of {cpus} CPUs: "
+                            f"{type(e).__name__}: {e}; fix: run the sweep again, or start one "
+                            "(`ray start --head`) and pass --ray-address") from e
         import ray
 
         address = str(ray.get_runtime_context().gcs_address)
@@ -537,7 +548,7 @@ def read_campaign(run_dir: Path) -> dict[str, Any]:
             champion, champion_round = rd["challenger"], rd.get("index") or 0
             final = {"successes": step["challenger_successes"], "n": ch_n,
                      "rate": step["challenger_rate"], "partial": False}
-    heldout = []
+    heldout: list[dict[str, Any]] = []
     for h in records:
         if h.get("event") != "heldout":
             continue
@@ -550,7 +561,8 @@ def read_campaign(run_dir: Path) -> dict[str, Any]:
     base_node = next((h for h in heldout if h["node"] == "baseline"), None)
     if base_node is None and final_node is not None and champion == baseline:
         base_node = final_node  # no promotion: the baseline is the final champion
-    nodes = [h["rate"] for h in heldout if h["node"] != "baseline" and h["rate"] is not None]
+    nodes: list[float] = [h["rate"] for h in heldout
+                          if h["node"] != "baseline" and h["rate"] is not None]
     rollouts = [r for r in records if r.get("event") == "rollout"]
     return {
         "run_dir": str(run_dir),
