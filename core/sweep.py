@@ -564,6 +564,10 @@ def read_campaign(run_dir: Path) -> dict[str, Any]:
     nodes: list[float] = [h["rate"] for h in heldout
                           if h["node"] != "baseline" and h["rate"] is not None]
     rollouts = [r for r in records if r.get("event") == "rollout"]
+    # the paper's "22 of 30 challengers at or below the champion": rates, so that a round whose
+    # evaluations differ in size (extra cases, an early stop) compares like with like
+    scored = [st for st in trajectory
+              if st["challenger_rate"] is not None and st["champion_rate"] is not None]
     return {
         "run_dir": str(run_dir),
         "name": spec.get("name"),
@@ -588,6 +592,9 @@ def read_campaign(run_dir: Path) -> dict[str, Any]:
         "node_max": max(nodes) if nodes else None,
         "nodes": len(nodes),
         "promotions": promotions,
+        "challengers_scored": len(scored),
+        "challengers_at_or_below": sum(st["challenger_rate"] <= st["champion_rate"]
+                                       for st in scored),
         "rollouts_run": sum(1 for r in rollouts if not r.get("cached")),
         "rollouts_cached": sum(1 for r in rollouts if r.get("cached")),
     }
@@ -723,11 +730,15 @@ def aggregate(sweep_dir: Path) -> dict[str, Any]:
             metrics[m] = mean_interval(vals, bounds=RATE if m in RATES else COUNT)
         base = [c["heldout_baseline"] for c in done if c["heldout_baseline"] is not None]
         out_cells.append({
-            "cell": cell["cell"], "b": sorted(cell["b"])[0] if len(cell["b"]) == 1 else None,
+            "cell": cell["cell"],
+            "b": (sorted(cell["b"])[0] if len(cell["b"]) == 1
+                  else cell["cell"].get("B") if not cell["b"] else None),
             "repeats": len(done), "campaigns": [c["name"] for c in done],
             "unfinished": [c["name"] for c in cell["unfinished"]],
             "metrics": metrics,
             "heldout_baseline": mean_interval(base, bounds=RATE),
+            "challengers_at_or_below": sum(c["challengers_at_or_below"] for c in done),
+            "challengers_scored": sum(c["challengers_scored"] for c in done),
             "baseline_train": mean_interval([c["baseline_train"]["rate"] for c in done
                                              if c["baseline_train"]["rate"] is not None],
                                             bounds=RATE),
@@ -783,7 +794,8 @@ def markdown(agg: dict[str, Any], figures: dict[str, str]) -> str:
              "the cases that have an outcome; `node mean` is the mean held-out success of the "
              "held-out nodes (final champion and the other nodes, baseline excluded); "
              "`rollouts spent` counts rollouts run (not from the cache).", ""]
-    head = [*keys, "B", "repeats", *METRICS.values(), "held-out baseline"]
+    head = [*keys, "B", "repeats", *METRICS.values(), "held-out baseline",
+            "challengers at or below the champion"]
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for cell in agg["cells"]:
         m = cell["metrics"]
@@ -792,7 +804,8 @@ def markdown(agg: dict[str, Any], figures: dict[str, str]) -> str:
                 + (f" (+{len(cell['unfinished'])} unfinished)" if cell["unfinished"] else "")]
         row += [_fmt(m["final_train"], True), _fmt(m["final_heldout"], True),
                 _fmt(m["node_mean"], True), _fmt(m["promotions"], False),
-                _fmt(m["rollouts_run"], False), _fmt(cell["heldout_baseline"], True)]
+                _fmt(m["rollouts_run"], False), _fmt(cell["heldout_baseline"], True),
+                f"{cell['challengers_at_or_below']} of {cell['challengers_scored']}"]
         lines.append("| " + " | ".join(row) + " |")
     sc = agg["scatter"]
     lines += ["", f"Training vs held-out over {sc['n']} held-out nodes: Pearson r = "
@@ -805,9 +818,14 @@ def markdown(agg: dict[str, Any], figures: dict[str, str]) -> str:
               "|---|---|---|---|---|---|---|---|---|---|"]
     for c in agg["campaigns"]:
         ft, bt = c["final_train"], c["baseline_train"]
-        state = "" if c["finished"] else " (unfinished)"
+        seed = c["seed"] if c["seed"] is not None else c["manifest_seed"]
+        b = c["b"] if c["b"] is not None else c["cell"].get("B", "-")
+        if not c["finished"]:
+            lines.append(f"| {c['name']} (unfinished) | {seed} | {b} | {c['rounds']}/"
+                         f"{c['rounds_planned'] or '-'} | - | - | - | - | - | {c['rollouts_run']} |")
+            continue
         lines.append(
-            f"| {c['name']}{state} | {c['seed']} | {c['b']} | {c['rounds']}/{c['rounds_planned']}"
+            f"| {c['name']} | {seed} | {b} | {c['rounds']}/{c['rounds_planned']}"
             f" | {bt['successes']}/{bt['n']} -> {ft['successes']}/{ft['n']} (R{c['champion_round']})"
             f" | {c['promotions']} | {_pct(c['heldout_baseline'])} | {_pct(c['heldout_final'])} "
             f"| {_pct(c['node_mean'])} ({_pct(c['node_min'])}-{_pct(c['node_max'])}, "
@@ -839,7 +857,7 @@ def plot_heldout_vs_b(agg: dict[str, Any], out: Path) -> None:
     colors = _series_colors(agg)
     series = sorted(colors)
     fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
-    bs = sorted({c["b"] for c in agg["cells"] if c["b"] is not None})
+    bs = sorted({c["b"] for c in agg["cells"] if c["b"] is not None and c["repeats"]})
     spread = 0.04 * len(series)
     for i, s in enumerate(series):
         cells = sorted((c for c in agg["cells"] if _series_of(c["cell"]) == s
@@ -940,18 +958,20 @@ def plot_train_vs_heldout(agg: dict[str, Any], out: Path) -> None:
 
 
 def plot_trajectories(agg: dict[str, Any], out: Path) -> None:
-    """Fig. 3: training success per round, one panel per B, one colour per selection rule
-    (series): each repeat's champion thin, their mean thick; promoted challengers as
-    triangles, rejected ones as crosses; the baseline dotted."""
+    """Fig. 3: training success per round of the finished campaigns, one panel per B, one
+    colour per selection rule (series): each repeat's champion thin, their mean thick; promoted
+    challengers as triangles, rejected ones as crosses; the baseline dotted."""
     plt = _plt()
     colors = _series_colors(agg)
-    bs = sorted({c["b"] for c in agg["campaigns"] if c["b"] is not None})
+    finished = [c for c in agg["campaigns"] if c["finished"]]
+    bs = sorted({c["b"] for c in finished if c["b"] is not None})
     if not bs:
         bs = [None]
-    fig, axes = plt.subplots(1, len(bs), figsize=(max(5.0, 3.6 * len(bs)), 3.8), dpi=120,
+    width = max(6.4, 3.6 * len(bs))
+    fig, axes = plt.subplots(1, len(bs), figsize=(width, 3.8), dpi=120,
                              sharey=True, squeeze=False)
     for ax, b in zip(axes[0], bs, strict=True):
-        camps = [c for c in agg["campaigns"] if c["b"] == b]
+        camps = [c for c in finished if c["b"] == b]
         for s in sorted({_series_of(c["cell"]) for c in camps}):
             col = colors.get(s, "k")
             runs = []
@@ -1005,8 +1025,8 @@ def plot_trajectories(agg: dict[str, Any], out: Path) -> None:
     handles["rejected challenger"] = Line2D([], [], marker="x", color="k", ls="")
     handles["baseline (mean)"] = Line2D([], [], ls=":", color="k")
     fig.legend(list(handles.values()), list(handles), loc="lower center", fontsize=7,
-               ncol=min(3, len(handles)), frameon=False)
-    rows = (len(handles) + 2) // 3
+               ncol=(ncol := 3 if width >= 9 else 2), frameon=False)
+    rows = (len(handles) + ncol - 1) // ncol
     fig.tight_layout(rect=(0, 0.07 * rows, 1, 1))
     fig.savefig(out)
     plt.close(fig)

@@ -154,6 +154,7 @@ def test_read_campaign_reads_old_and_new_journal_fields(tmp_path: Path) -> None:
     assert c["node_mean"] == pytest.approx(0.4) and c["nodes"] == 2
     assert c["heldout"][1]["train"] == {"successes": 1, "n": 4, "rate": 0.25, "partial": True}
     assert (c["rollouts_run"], c["rollouts_cached"]) == (1, 1)
+    assert (c["challengers_at_or_below"], c["challengers_scored"]) == (1, 2)  # 1/4 <= 5/10
 
     # the new fields: n is planned, n_run ran with an outcome (infra errors excluded), ci95,
     # and the round's own evaluation summaries
