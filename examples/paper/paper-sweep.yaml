@@ -12,7 +12,7 @@
 # here it is seed 0 of the first five listed). The scripted agent and mutate optimizer run it
 # without a model API; for the paper's agents swap those sections (--set 'agent={type: codex,
 # ...}' --set 'optimizer={type: codex, ...}'). At the paper's scale this is 4 x 4 x 3 = 48
-# campaigns and about 170,000 rollouts: a cluster's job, not a laptop's (docs/replication.md).
+# campaigns and about 79,000 rollouts: a cluster's job, not a laptop's (docs/replication.md).
 # Needs `pip install 'hevo[libero]'`. Relative paths resolve against this file's folder.
 name: paper
 seed: 0
