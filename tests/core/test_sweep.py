@@ -82,6 +82,15 @@ def test_a_sweep_dir_of_another_spec_or_a_changed_spec_is_refused(fake_campaign:
     lines: list[str] = []
     assert Sweep(c.spec_path, ["B=2"], 1, sweep_dir=sw, say=lines.append).run() == 0
     assert "1 finished, 0 to run" in lines[0]
+    # `hevo report` on the sweep directory aggregates it (rounds 0: figures all the same);
+    # a sweep directory is reported alone
+    from hevo.core.cli import main
+
+    assert main(["report", str(sw)]) == 0
+    for name in ("sweep.md", "sweep.json", "heldout_vs_b.png", "train_vs_heldout.png",
+                 "trajectories.png"):
+        assert (sw / "report" / name).is_file()
+    assert main(["report", str(sw), str(c.run_dir)]) == 2
 
 
 # --------------------------------------------------------------------------- statistics
