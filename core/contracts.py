@@ -505,7 +505,9 @@ def pair_evaluations(champion: Evaluation, challenger: Evaluation) -> Pairing:
         Undecidable: a rollout of either ended in an infrastructure error.
     """
     plan = challenger.planned_cases
-    if champion.planned is not challenger.planned or not plan:  # else: the loop's one plan
+    # skip the comparison only for the loop's one plan object (an empty tuple is a singleton:
+    # two evaluations that list no plan are not "the same plan")
+    if not (champion.planned and champion.planned is challenger.planned) or not plan:
         a, b = {c.key for c in champion.planned_cases}, {c.key for c in plan}
         if a != b:
             raise ValueError(f"champion and challenger were evaluated on different cases "
