@@ -220,12 +220,12 @@ from hevo.testing import SelectorContract
 
 class Eager(ChampionChallenger):
     name = "eager"
-    def settled(self, champion, partial, remaining):
+    def settled(self, champion, partial, context=None):
         return True  # claims to know the verdict before any rollout
 
 class Unchecked(ChampionChallenger):
     name = "unchecked"
-    def decide(self, champion, challenger):
+    def decide(self, champion, challenger, context=None):
         from hevo.core import Decision
         return Decision(promote=challenger.successes > champion.successes, reason="more")
 
@@ -239,10 +239,11 @@ class TestUnchecked(SelectorContract):
     def selector(self):
         return Unchecked()
 ''')
-    res.assert_outcomes(passed=10, failed=2)
+    res.assert_outcomes(passed=17, failed=3)
     failed = _failed(res)
     assert failed == {"TestEager::test_settled_never_contradicts_decide",
-                      "TestUnchecked::test_requires_the_same_cases"}
+                      "TestUnchecked::test_requires_the_same_cases",
+                      "TestUnchecked::test_infrastructure_errors_are_not_outcomes"}
 
 
 def test_simulator_contract_catches_unseeded_and_heavy(pytester: pytest.Pytester) -> None:
