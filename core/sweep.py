@@ -593,8 +593,9 @@ def read_campaign(run_dir: Path) -> dict[str, Any]:
         "nodes": len(nodes),
         "promotions": promotions,
         "challengers_scored": len(scored),
-        "challengers_at_or_below": sum(st["challenger_rate"] <= st["champion_rate"]
-                                       for st in scored),
+        "challengers_at_or_below": sum(
+            1 for st in scored
+            if float(st["challenger_rate"] or 0.0) <= float(st["champion_rate"] or 0.0)),
         "rollouts_run": sum(1 for r in rollouts if not r.get("cached")),
         "rollouts_cached": sum(1 for r in rollouts if r.get("cached")),
     }
