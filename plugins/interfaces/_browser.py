@@ -55,6 +55,19 @@ from typing import Any, Literal, TypeVar
 T = TypeVar("T")
 
 CHROMIUM = "/usr/bin/chromium"
+#: Bound on one page call (load a URL, add a style, resize, run a script). Generous: a page that
+#: stops answering is replaced, and on 2 shared cores under a load of 40 (8 rollouts and other
+#: jobs) a page's first load has taken over 15 s.
+CALL_TIMEOUT_S = 90.0
+#: What Playwright 1.66 passes as ``--disable-features`` (its ``chromiumSwitches.ts``); a test
+#: checks that the installed Playwright's list is still part of it.
+PLAYWRIGHT_DISABLED_FEATURES = (
+    "AvoidUnnecessaryBeforeUnloadCheckSync", "DestroyProfileOnBrowserClose", "HttpsUpgrades",
+    "HttpsFirstBalancedModeAutoEnable", "LensOverlay", "MediaRouter", "PaintHolding",
+    "SuppressFullscreenFromUnfocusedView", "ThirdPartyStoragePartitioning",
+    "AvoidCorsURLLoaderRestartOnRedirect", "TcpPortRandomizationWin", "OptimizationHints",
+    "NetworkTimeServiceQuerying", "AimEnabled", "PreconnectToSearch",
+)
 #: Flags measured to work here (docs/interfaces/viser.md): software WebGL, nothing reaches out.
 FLAGS = (
     "--headless",
@@ -68,6 +81,11 @@ FLAGS = (
     "--disable-dev-shm-usage",
     "--disable-extensions",
     "--mute-audio",
+    # Headless Chromium still builds each window's omnibox popup as a WebUI page, one renderer
+    # (about 30 MB) per browser context, i.e. per rollout here. Chromium reads only the last
+    # --disable-features, so Playwright's own list (PLAYWRIGHT_DISABLED_FEATURES) is repeated.
+    "--disable-features=" + ",".join((*PLAYWRIGHT_DISABLED_FEATURES, "WebUIOmniboxPopup",
+                                      "WebUIOmniboxAimPopup")),
 )
 
 #: Injected before the page's own scripts: WebGL without multisampling. Software WebGL
@@ -377,7 +395,7 @@ class Page:
     def alive(self) -> bool:
         raise NotImplementedError
 
-    def goto(self, url: str, timeout: float = 30.0) -> None:
+    def goto(self, url: str, timeout: float = CALL_TIMEOUT_S) -> None:
         raise NotImplementedError
 
     def add_style(self, css: str) -> None:
@@ -386,7 +404,7 @@ class Page:
     def _resize(self, width: int, height: int) -> None:
         raise NotImplementedError
 
-    def evaluate(self, js: str, arg: Any = None, timeout: float = 15.0) -> Any:
+    def evaluate(self, js: str, arg: Any = None, timeout: float = CALL_TIMEOUT_S) -> Any:
         raise NotImplementedError
 
     def screenshot(self, fmt: str = "png", quality: int = 85) -> bytes:
@@ -483,16 +501,17 @@ class AgentPage(Page):
                 raise BrowserCrashed(f"the page crashed: {e}") from e
             raise
 
-    def goto(self, url: str, timeout: float = 30.0) -> None:
+    def goto(self, url: str, timeout: float = CALL_TIMEOUT_S) -> None:
         self._call(self._page.goto(url, wait_until="load", timeout=timeout * 1000), timeout + 5)
 
     def add_style(self, css: str) -> None:
-        self._call(self._page.add_style_tag(content=css), 15)
+        self._call(self._page.add_style_tag(content=css), CALL_TIMEOUT_S)
 
     def _resize(self, width: int, height: int) -> None:
-        self._call(self._page.set_viewport_size({"width": width, "height": height}), 15)
+        self._call(self._page.set_viewport_size({"width": width, "height": height}),
+                   CALL_TIMEOUT_S)
 
-    def evaluate(self, js: str, arg: Any = None, timeout: float = 15.0) -> Any:
+    def evaluate(self, js: str, arg: Any = None, timeout: float = CALL_TIMEOUT_S) -> Any:
         return self._call(self._page.evaluate(js, arg), timeout)
 
     def screenshot(self, fmt: str = "png", quality: int = 85) -> bytes:
@@ -508,7 +527,7 @@ class AgentPage(Page):
             res = await self._cdp.send("Page.captureScreenshot", params)
             return str(res["data"])
 
-        return base64.b64decode(self._call(capture(), 40))
+        return base64.b64decode(self._call(capture(), CALL_TIMEOUT_S))
 
     def crash(self) -> None:
         loop = self._browser._loop
@@ -553,20 +572,21 @@ class RemotePage(Page):
             self.crashed = True
             raise
 
-    def goto(self, url: str, timeout: float = 30.0) -> None:
+    def goto(self, url: str, timeout: float = CALL_TIMEOUT_S) -> None:
         self._call("goto", timeout, url=url)
 
     def add_style(self, css: str) -> None:
-        self._call("style", 15, css=css)
+        self._call("style", CALL_TIMEOUT_S, css=css)
 
     def _resize(self, width: int, height: int) -> None:
-        self._call("size", 15, width=width, height=height)
+        self._call("size", CALL_TIMEOUT_S, width=width, height=height)
 
-    def evaluate(self, js: str, arg: Any = None, timeout: float = 15.0) -> Any:
+    def evaluate(self, js: str, arg: Any = None, timeout: float = CALL_TIMEOUT_S) -> Any:
         return self._call("evaluate", timeout, js=js, arg=arg)
 
     def screenshot(self, fmt: str = "png", quality: int = 85) -> bytes:
-        return base64.b64decode(self._call("screenshot", 40, format=fmt, quality=quality))
+        return base64.b64decode(self._call("screenshot", CALL_TIMEOUT_S, format=fmt,
+                                           quality=quality))
 
     def crash(self) -> None:
         with contextlib.suppress(BrowserError):

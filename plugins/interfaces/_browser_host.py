@@ -360,8 +360,9 @@ class Service:
             if op == "status":
                 return self.status()
             if op == "new_page":
-                return await self._new_page(mine, int(msg["width"]), int(msg["height"]),
-                                            [str(s) for s in msg.get("scripts", [])])
+                return await asyncio.wait_for(
+                    self._new_page(mine, int(msg["width"]), int(msg["height"]),
+                                   [str(s) for s in msg.get("scripts", [])]), 180)
             pid = int(msg.get("page", -1))
             if pid not in mine:
                 raise Crashed(f"no page {pid} of this worker (it has gone)")

@@ -443,7 +443,7 @@ class ViserInterface(Interface):
                         "update before the compositor screenshot (unused by canvas capture, "
                         "which reads the frame it drew).")
         ack_timeout_s: float = Field(
-            default=30.0, gt=0.0, le=300.0,
+            default=60.0, gt=0.0, le=600.0,
             description="A page that does not acknowledge within this is treated as crashed.")
         antialias: bool = Field(
             default=False,

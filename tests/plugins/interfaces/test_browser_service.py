@@ -339,3 +339,19 @@ def test_a_bad_directory_is_refused(tmp_path: Path, monkeypatch: pytest.MonkeyPa
     monkeypatch.setenv("HEVO_BROWSER_DIR", str(d))
     with pytest.raises(_browser.BrowserError, match="0700"):
         _browser.service_root()
+
+
+def test_hevo_keeps_playwrights_disabled_features() -> None:
+    """Chromium reads the last --disable-features only, so hevo's flag repeats Playwright's."""
+    import re
+
+    import playwright
+
+    bundle = Path(playwright.__file__).parent / "driver" / "package" / "lib" / "coreBundle.js"
+    text = bundle.read_text(errors="replace") if bundle.exists() else ""
+    m = re.search(r"disabledFeatures = \[(.*?)\]\.filter\(Boolean\)", text, re.S)
+    if m is None:
+        pytest.skip("this Playwright's switches are not where 1.66 keeps them")
+    theirs = {f for f in re.findall(r'"([A-Za-z0-9]+)"', m.group(1)) if not f.startswith("ms")}
+    ours = next(f for f in _browser.FLAGS if f.startswith("--disable-features="))
+    assert theirs <= set(ours.split("=", 1)[1].split(",")), theirs - set(ours.split(","))
