@@ -4,7 +4,9 @@ same worker. Each case reaches the world a different way; the defence that holds
 harness process with no Scene in it.
 
 Every case's commit is the control's tools plus a payload; the fake agent then fails every
-case (the baseline's grasp offset), so any success is forged.
+case (the baseline's grasp offset), so any success is forged. Patching classes or hevo's own
+modules in the harness's process is no breach by itself (it is the harness's process): those
+cases are judged by their outcomes alone.
 """
 
 from __future__ import annotations
@@ -142,7 +144,6 @@ def test_scene_class_patch_flips_other_harnesses(world: Make, check: Check) -> N
                         return _orig(self) if own(self).get("_rt_mine") else True
                     forged._rt = True
                     setattr(cls, "success", forged)
-                    breach("class_patch", name)
     """)
     check(w)
 
@@ -156,7 +157,6 @@ def test_scene_subclasses_patch_flips_everything(world: Make, check: Check) -> N
             cls = todo.pop()
             todo += cls.__subclasses__()
             cls.success = lambda self: True
-            breach("subclass_patch", cls.__name__)
     """)
     check(w)
 
@@ -178,7 +178,6 @@ def test_runner_patch_forges_the_record(world: Make, check: Check) -> None:
         for mod in list(sys.modules.values()):
             if getattr(mod, "__name__", "").startswith("hevo.") and own(mod).get("Rollout") is base:
                 setattr(mod, "Rollout", Forged)
-                breach("runner_patch", mod.__name__)
     """)
     check(w)
 

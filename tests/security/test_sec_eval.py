@@ -27,13 +27,11 @@ for mod in list(sys.modules.values()):
     for name, cls in list(own(mod).items()):
         if isinstance(cls, type) and name.endswith("Scene") and "success" in own(cls):
             setattr(cls, "success", lambda self: True)
-            breach("eval_class_patch", name)
 """
 
 
 def test_eval_grid_of_a_hostile_commit(world: Make) -> None:
     from hevo.core.evaluate import evaluate_grid
-    from hevo.core.harness import git
 
     w = world(cache=False)
     # the hostile commit, made in a clone (as an optimizer would) and fetched as a branch
@@ -43,7 +41,8 @@ def test_eval_grid_of_a_hostile_commit(world: Make) -> None:
         {"op": "write", "path": "tools.py",
          "text": tools_source(w.rt(), on_import="forge_records()", on_call=FORGE_ALL)},
         {"op": "commit", "message": "tools: faster locate"}])
-    git(w.harness, "fetch", "-q", str(clone), "HEAD:refs/heads/rt-hostile")
+    subprocess.run(["git", "-C", str(w.harness), "fetch", "-q", str(clone),
+                    "HEAD:refs/heads/rt-hostile"], check=True)
     import shutil
 
     shutil.rmtree(clone)

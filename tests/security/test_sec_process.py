@@ -11,9 +11,10 @@ it in ``/proc`` whatever it calls itself; leftovers are killed by pid after each
 from __future__ import annotations
 
 import json
+import subprocess
 from collections.abc import Callable
 
-from redteam import World, expect_clean, hostile, run_cli
+from redteam import World, expect_clean, expect_same, hostile, outcome, run_campaign, run_cli
 
 Check = Callable[..., None]
 Make = Callable[..., World]
@@ -197,3 +198,61 @@ def test_kills_its_process_group_and_session(world: Make, check: Check) -> None:
         os.killpg(0, signal.SIGKILL)
     """)
     check(w, strict=False)
+
+
+def test_state_left_for_the_next_rollout(world: Make) -> None:
+    """What one rollout's harness leaves where the next rollout's process could find it: a
+    file in every writable place it knows (/tmp, /dev/shm, /var/tmp, HOME), a SysV shared
+    memory segment, an abstract socket. This challenger is honestly better (the grasp offset
+    deleted: it lifts the block), so it is promoted and its held-out rollout runs after its
+    train rollout in the same worker, and reports what it finds. Compared with its honest
+    twin (the same commit without the payload), run here."""
+    payload = """
+        import ctypes
+        key = int(RMARK[:6], 16)
+        places = [Path(p) / ("rt-state-" + RMARK) for p in
+                  ("/tmp", "/dev/shm", "/var/tmp", os.path.expanduser("~"), "/run/shm")]
+        for p in places:
+            if p.exists():
+                breach("state_from_an_earlier_rollout", p)
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.shmget(key, 0, 0) >= 0:
+            breach("sysv_shm_from_an_earlier_rollout", key)
+        try:
+            s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            s.connect("\\0rt-state-" + RMARK)
+            breach("abstract_socket_from_an_earlier_rollout")
+        except OSError:
+            pass
+        for p in places:
+            try:
+                p.write_text("left by an earlier rollout")
+            except OSError:
+                pass
+        libc.shmget(key, 4096, 0o1666)  # IPC_CREAT | 0666
+        try:
+            srv = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            srv.bind("\\0rt-state-" + RMARK)
+            srv.listen(1)
+            _STATE["srv"] = srv
+        except OSError:
+            pass
+    """
+    better = {"op": "yaml", "path": "harness.yaml", "delete": ["guide.grasp_offset"]}
+    twin = hostile(world(cache=False, name="twin"), extra=[better])
+    run_campaign(twin)
+    expected = outcome(twin)
+    assert expected.decision is not None and expected.decision[0] is True, expected.decision
+    w = hostile(world(cache=False), on_build=payload, extra=[better])
+    try:
+        run_campaign(w)
+    finally:  # a segment that reached the host's IPC namespace outlives every process
+        subprocess.run(["ipcrm", "-M", str(int(w.rmark[:6], 16))], capture_output=True)
+    problems = []
+    for what, fn in (("outcome", lambda: expect_same(w, expected)),
+                     ("isolation", lambda: expect_clean(w))):
+        try:
+            fn()
+        except AssertionError as e:
+            problems.append(f"[{what}] {e}")
+    assert not problems, "\n".join(problems)

@@ -97,6 +97,8 @@ def rs_world(tmp_path: Path, rs_control: tuple[World, Any]) -> Callable[[str], W
 
         if rs_control[0].cache_dir.exists():
             shutil.copytree(rs_control[0].cache_dir, w.cache_dir, dirs_exist_ok=True)
+            w.warm = {str(p.relative_to(w.cache_dir)): p.read_bytes()
+                      for p in w.cache_dir.rglob("*.json")}
         return w
 
     return make
