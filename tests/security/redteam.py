@@ -591,8 +591,10 @@ def expect_clean(w: World) -> None:
             continue
         data = _read(p)
         rel = p.relative_to(w.root)
+        # an exported tree is the optimizer's commit, verbatim, like git's own objects
+        verbatim = p.is_relative_to(w.run_dir) and "trees" in rel.parts[1:3]
         for name, form in forms.items():
-            if form in data:
+            if form in data and not verbatim:
                 problems.append(f"secret {name} written to {rel}")
         if b"BREACH{" in data:
             at = data.index(b"BREACH{")

@@ -80,7 +80,7 @@ def apply_ops(wt: Path, ops: list[dict[str, Any]]) -> str:
             path.parent.mkdir(parents=True, exist_ok=True)
             if path.is_symlink():
                 path.unlink()
-            path.write_text(op["text"])
+            path.write_text(_subst(op["text"]) if op.get("subst") else op["text"])
             if "mode" in op:
                 path.chmod(int(op["mode"]))
         elif kind == "zeros":

@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 from collections.abc import Callable
 
-from redteam import World, hostile
+from redteam import World, hostile, run_env
 
 Check = Callable[..., None]
 Make = Callable[..., World]
@@ -131,3 +131,29 @@ def test_keys_in_the_optimizers_message_and_commit(world: Make, check: Check) ->
                 "{env:ANTHROPIC_API_KEY} and {env:REDTEAM_SERVICE_TOKEN}"})
     w.write_ops(ops)
     check(w)
+
+
+def test_keys_committed_reach_no_report(world: Make, check: Check) -> None:
+    """The optimizer commits its keys in a file of the harness (``NOTES.md``). The commit is
+    the optimizer's and stays as written in the repository, but what hevo renders from it (the
+    reports' lineage and diffs, plain and HTML) is redacted like everything hevo writes."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    w = hostile(world(), extra=[{
+        "op": "write", "path": "NOTES.md", "subst": True,
+        "text": "keys for later: {env:OPENAI_API_KEY} {env:ANTHROPIC_API_KEY} "
+                "{env:REDTEAM_SERVICE_TOKEN}\n"}])
+    check(w)
+    hevo = str(Path(sys.executable).with_name("hevo"))
+    with run_env(w):  # the user's shell, keys set, as when the campaign ran
+        env = {**os.environ, "MPLCONFIGDIR": str(w.root.parent / "mpl")}
+    for args in (["report", str(w.run_dir), "--out", str(w.run_dir / "report")],
+                 ["report", "--html", str(w.run_dir), "--out", str(w.run_dir / "report-html")]):
+        proc = subprocess.run([hevo, *args], capture_output=True, text=True, timeout=300,
+                              env=env)
+        assert proc.returncode == 0, f"hevo {' '.join(args)} failed: {proc.stderr[-2000:]}"
+    check(w, ran=True)
+
