@@ -182,15 +182,14 @@ def run(args: argparse.Namespace) -> list[dict[str, Any]]:
                     "cpu_s": round(time.process_time() - t0, 1),
                 }
                 rows.append(row)
-                if not args.json:
-                    ex = "" if exact is None else f" (exact {exact:.3f})"
-                    print(f"{sel.name:20s} B={b:<4d} gain={gain:+.2f} "
-                          f"{row['measures']:15s} {row['promote']:.3f} +- {row['promote_se']:.3f}"
-                          f"{ex}; challenger rollouts {row['challenger_rollouts']:.1f} +- "
-                          f"{row['challenger_rollouts_se']:.1f} (decided at "
-                          f"{row['cases_at_decision']:.0f}), champion extra "
-                          f"{row['champion_extra_rollouts']:.1f}  [{row['cpu_s']} cpu s]",
-                          flush=True)
+                ex = "" if exact is None else f" (exact {exact:.3f})"
+                print(f"{sel.name:20s} B={b:<4d} gain={gain:+.2f} "
+                      f"{row['measures']:15s} {row['promote']:.3f} +- {row['promote_se']:.3f}"
+                      f"{ex}; challenger rollouts {row['challenger_rollouts']:.1f} +- "
+                      f"{row['challenger_rollouts_se']:.1f} (decided at "
+                      f"{row['cases_at_decision']:.0f}), champion extra "
+                      f"{row['champion_extra_rollouts']:.1f}  [{row['cpu_s']} cpu s]",
+                      file=sys.stderr if args.json else sys.stdout, flush=True)
     return rows
 
 
@@ -220,10 +219,15 @@ def plot(rows: list[dict[str, Any]], path: str) -> None:
                         yerr=[2 * r["promote_se"] for r in alt], marker="o", color=col,
                         label=name, capsize=3)
             for r in alt:
-                a2.annotate(f"B={r['b']}", (r["challenger_rollouts"], r["promote"]),
-                            textcoords="offset points", xytext=(4, -10), fontsize=7, color=col)
+                if r["promote"] < 0.999:  # the always-promoting rules would pile labels at 1
+                    a2.annotate(f"B={r['b']}", (r["challenger_rollouts"], r["promote"]),
+                                textcoords="offset points", xytext=(4, -10), fontsize=7,
+                                color=col)
     a1.axhline(0.05, color="k", ls=":", lw=1)
+    bs = sorted({r["b"] for r in rows})
     a1.set_xscale("log")
+    a1.set_xticks(bs, [str(b) for b in bs])
+    a1.minorticks_off()
     a1.set_xlabel("training sample B (cases)")
     a1.set_ylabel("false-promotion rate (challenger no better)")
     a1.set_ylim(-0.02, 1.02)
@@ -259,7 +263,15 @@ def main() -> None:
     ap.add_argument("--mode", choices=["driver", "complete"], default="driver")
     ap.add_argument("--plot", default=None, help="write the figure here (PNG)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--from-json", default=None,
+                    help="re-plot (with --plot) the rows of an earlier --json run instead")
     args = ap.parse_args()
+    if args.from_json:
+        with open(args.from_json) as f:
+            rows = json.load(f)["rows"]
+        if args.plot:
+            plot(rows, args.plot)
+        return
     if args.concentration == 0:
         args.concentration = None
     rows = run(args)
