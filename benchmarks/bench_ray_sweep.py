@@ -58,25 +58,6 @@ results_dir: run
 """
 
 
-def _preunpack(harness: Path, scratch: Path) -> str:
-    """Unpack the baseline's tree where the Ray workers look for it, readable by the sandbox's
-    uid. A workaround, until plugins/executors/ray.py's unpack_tree stops leaving its folder
-    0700 (as root every sandbox runs as a uid of its own, which cannot read it, and every
-    rollout ends in harness_error): the workers find this copy by its digest and use it."""
-    import hashlib
-
-    from hevo.core.harness import export_tree, git
-    from hevo.core.spec import GateSection
-    from hevo.plugins.executors.ray import pack_tree, unpack_tree
-
-    commit = git(harness, "rev-parse", "main")
-    tree = export_tree(harness, commit, scratch, GateSection())
-    data = pack_tree(Path(tree.path))
-    dest = unpack_tree(data, hashlib.sha256(data).hexdigest())
-    os.chmod(dest, 0o755)
-    return str(dest)
-
-
 def _journal(run_dir: Path) -> list[dict[str, Any]]:
     return [json.loads(x) for x in (run_dir / "journal.jsonl").read_text().splitlines()]
 
@@ -124,9 +105,6 @@ def main() -> None:
         if not (d / "harness").exists():
             init_harness(d / "harness", str(files("hevo.testing") / "fake_harness"))
         (d / "spec.yaml").write_text(_spec(a.b, a.rollout_s))
-        unpacked = _preunpack(d / "harness", d / "export")
-        if not a.json:
-            print(f"workaround: harness tree unpacked for the workers at {unpacked} (0755)")
         cpus = a.b * a.campaigns
         cmd = [sys.executable, "-m", "hevo.core.cli", "sweep", str(d / "spec.yaml"),
                "--repeats", str(a.campaigns), "--parallel", str(a.campaigns),

@@ -52,6 +52,7 @@ from .seeding import rollout_seed, stable_seed
 from .selection import (
     BlockRequest,
     BlockResult,
+    ExtraCases,
     InfraFailure,
     evaluation_record,
     infra_rollouts,
@@ -119,6 +120,7 @@ class Campaign:
         self._stop_reason: str | None = None
         self._timing: defaultdict[str, float] = defaultdict(float)
         self._trees: dict[str, str] = {}
+        self._extras: ExtraCases | None = None
 
     # ------------------------------------------------------------------ setup
     def _prepare(self) -> None:
@@ -164,6 +166,8 @@ class Campaign:
         return {k: self.spec.section(k) for k in ("simulator", "interface", "agent")}
 
     def _build(self) -> None:
+        # every plugin's own modules, the worker-side kinds included, before anything runs
+        self.reg.check_spec_requirements(self.spec.plugin_sections())
         self.optimizer: Optimizer = self.reg.build("optimizer", self.spec.section("optimizer"))
         self.selector: Selector = self.reg.build("selector", self.spec.section("selector"))
         self.executor: Executor = self.reg.build("executor", self.spec.section("executor"))
@@ -577,7 +581,8 @@ class Campaign:
         outcome = run_decision(
             self.selector, champ_eval, self.train.cases, challenger, run_block,
             champion_label=champ_label, challenger_label=ch_label, context=ctx,
-            early_stop=spec.early_stop, default_block=self._block_size(), on_event=on_event)
+            early_stop=spec.early_stop, default_block=self._block_size(), on_event=on_event,
+            extra=self._extra_cases() if spec.extra_cases else None)
         if outcome.decision is None:
             if outcome.stop == "budget":
                 raise BudgetExceeded(self._stop_reason or "budget reached")
@@ -606,6 +611,12 @@ class Campaign:
         self.journal.append("round", round=rnd.model_dump(mode="json"),
                             timings=self._timings(t_round))
         return rnd, (ch_eval if decision.promote else champ_eval)
+
+    def _extra_cases(self) -> ExtraCases:
+        """The campaign's one sequence of extra training cases (never a held-out seed)."""
+        if self._extras is None:
+            self._extras = ExtraCases(self.train, self.heldout)
+        return self._extras
 
     def _block_size(self) -> int:
         """Cases a decision runs between two looks when the selector has no preference: as many

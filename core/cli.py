@@ -135,8 +135,11 @@ def main(argv: list[str] | None = None) -> int:
         return int(_COMMANDS[args.cmd](args) or 0)
     except HevoError as e:
         from rich.console import Console
+        from rich.markup import escape
 
-        Console(stderr=True, highlight=False).print(f"[bold red]error:[/] {e}", markup=True,
+        # the message is text, never markup: "hevo[ray]" or "[lift, stack]" must print as is
+        Console(stderr=True, highlight=False).print(f"[bold red]error:[/] {escape(str(e))}",
+                                                    markup=True,
                                                     soft_wrap=True)
         return e.exit_code
     except KeyboardInterrupt:
@@ -150,9 +153,11 @@ def main(argv: list[str] | None = None) -> int:
 def cmd_validate(args: argparse.Namespace) -> int:
     from rich.console import Console
 
+    from .plugins import registry
     from .spec import load_spec
 
     spec = load_spec(args.spec, overrides=args.set)
+    registry().check_spec_requirements(spec.plugin_sections())
     c = Console(highlight=False)
     ho = spec.heldout_set()
     c.print(f"[green]ok[/]: {args.spec} — campaign [bold]{spec.name}[/], {spec.rounds} rounds, "

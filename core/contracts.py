@@ -56,6 +56,15 @@ class Plugin(abc.ABC):  # noqa: B024 - each kind's base declares the abstract me
 
     name: ClassVar[str] = ""
     kind: ClassVar[str] = ""
+    #: Python modules the plugin imports when it runs (``("robosuite", "mujoco")``), checked by
+    #: ``hevo validate`` and at the start of ``hevo run`` before any rollout, in the driver,
+    #: also for the kinds only workers build (simulator, interface, agent).
+    requires: ClassVar[tuple[str, ...]] = ()
+    #: The package extra that installs :attr:`requires` (``"robosuite"`` for
+    #: ``pip install 'hevo[robosuite]'``); a third-party plugin names its own install command in
+    #: :attr:`install_hint` instead.
+    extra: ClassVar[str] = ""
+    install_hint: ClassVar[str] = ""
 
     class Config(PluginConfig):
         pass

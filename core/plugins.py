@@ -177,6 +177,31 @@ class Registry:
         return [i for k in _HOOK_OF_KIND for i in sorted(self._by_kind[k].values(),
                                                           key=lambda x: x.name)]
 
+    def check_requirements(self, kind: str, name: str) -> None:
+        """Import every module the plugin ``name`` of ``kind`` declares in ``requires``; raise a
+        :class:`PluginError` naming the module, the error and the install command when one
+        fails (a missing extra is a spec that cannot run, not a rollout that failed)."""
+        import importlib
+
+        cls = self.get(kind, name)
+        for module in cls.requires:
+            try:
+                importlib.import_module(module)
+            except Exception as e:  # an ImportError, or a module that breaks on import
+                why = ("is not installed" if isinstance(e, ModuleNotFoundError)
+                       and e.name is not None and module.startswith(e.name)
+                       else f"fails to import ({type(e).__name__}: {str(e)[:300]})")
+                fix = cls.install_hint or (f"pip install 'hevo[{cls.extra}]'" if cls.extra
+                                           else f"install the Python package that provides "
+                                                f"{module!r}")
+                raise PluginError(f"{KIND_LABEL.get(kind, kind)} {name!r} needs the Python "
+                                  f"module {module!r}, which {why}. Fix: {fix}") from e
+
+    def check_spec_requirements(self, sections: dict[str, dict[str, Any]]) -> None:
+        """:meth:`check_requirements` for each ``{kind: {"type": name, ...}}`` section."""
+        for kind, section in sections.items():
+            self.check_requirements(kind, str(section["type"]))
+
     @overload
     def build(self, kind: Literal["simulator"], section: dict[str, Any]) -> Simulator: ...
     @overload

@@ -168,6 +168,11 @@ class CampaignSpec(_Strict):
     gate: GateSection = GateSection()
     early_stop: bool = Field(True, description="Stop a challenger's evaluation once the "
                              "selector's decision to keep the champion can no longer change.")
+    extra_cases: int = Field(0, ge=0, le=100_000, description="Most cases one decision may add "
+                             "to the training sample when the selector asks for more (the "
+                             "`sequential` selector does while its test is open): new seeds of "
+                             "the training tasks, the same for champion and challenger, never "
+                             "held-out ones. 0: a decision sees the training sample only.")
     cache: CacheSection = CacheSection()
     sandbox: SandboxSection = SandboxSection()
     protected_paths: list[str] = Field(default_factory=list, description="Globs the optimizer "
@@ -200,6 +205,11 @@ class CampaignSpec(_Strict):
 
     def heldout_set(self) -> CaseSet | None:
         return self.heldout.to_caseset("heldout") if self.heldout else None
+
+    def plugin_sections(self) -> dict[str, dict[str, Any]]:
+        """``{kind: section}`` for the six plugin kinds, in the order a campaign uses them."""
+        return {k: self.section(k) for k in ("simulator", "interface", "agent", "optimizer",
+                                             "selector", "executor")}
 
     def section(self, kind: str) -> dict[str, Any]:
         sec: PluginSection = getattr(self, kind)

@@ -5,13 +5,14 @@ a rollout would pay it twice. The zygote pays it once per worker: it runs inside
 imports what its role needs, never runs untrusted code itself, and forks one child per rollout.
 
 With ``--isolate`` (the bwrap sandbox, which gives the zygote a user namespace of its own), each
-child enters a new PID and mount namespace before any untrusted code runs: a private ``/tmp``,
-its own ``/proc``, only its harness tree at ``/harness`` (read-only), no capabilities and
-``no_new_privs``. It runs as PID 1 of its namespace, so when it ends, or when the worker kills it,
-every process it started ends too: nothing a rollout starts outlives it, and nothing one rollout
-leaves behind is seen by the next. The zygote is not dumpable (no ptrace, no /proc/PID/mem) and is
-invisible from a child's PID namespace. Without ``--isolate`` (``sandbox: off``) a child is only
-its own process group.
+child enters a new PID, mount and IPC namespace before any untrusted code runs: a private ``/tmp``
+and a fresh copy of every other writable scratch file system (``/dev/shm``), no SysV IPC or POSIX
+message queue of an earlier child, its own ``/proc``, only its harness tree at ``/harness`` (read-
+only), no capabilities and ``no_new_privs``. It runs as PID 1 of its namespace, so when it ends,
+or when the worker kills it, every process it started ends too: nothing a rollout starts outlives
+it, and nothing one rollout leaves behind is seen by the next. The zygote is not dumpable (no
+ptrace, no /proc/PID/mem) and is invisible from a child's PID namespace. Without ``--isolate``
+(``sandbox: off``) a child is only its own process group.
 
 Protocol on the control socket (a :class:`~hevo.core.ipc.Channel`): the worker sends the child's
 channel socket as SCM_RIGHTS with one byte, then ``{"op": "spawn", "tree": NAME}`` (harness role)
@@ -36,6 +37,7 @@ from .ipc import Channel, ProtocolError
 
 _CLONE_NEWNS = 0x00020000
 _CLONE_NEWPID = 0x20000000
+_CLONE_NEWIPC = 0x08000000
 _MS_RDONLY, _MS_NOSUID, _MS_NODEV, _MS_REMOUNT, _MS_BIND, _MS_REC, _MS_PRIVATE = (
     1, 2, 4, 32, 4096, 16384, 1 << 18)
 _MNT_DETACH = 2
@@ -52,9 +54,25 @@ def _check(rc: int, what: str) -> None:
         raise OSError(err, f"{what}: {os.strerror(err)}")
 
 
-def _mount(libc: Any, src: str, dst: str, fstype: str | None, flags: int) -> None:
+def _mount(libc: Any, src: str, dst: str, fstype: str | None, flags: int,
+           data: str | None = None) -> None:
     _check(libc.mount(src.encode(), dst.encode(), fstype.encode() if fstype else None,
-                      ctypes.c_ulong(flags), None), f"mount {dst}")
+                      ctypes.c_ulong(flags), data.encode() if data else None), f"mount {dst}")
+
+
+def _tmpfs_sizes() -> dict[str, str]:
+    """``size=`` of each tmpfs mount, so that a fresh copy is no larger than what it covers (a
+    tmpfs without one may take half the host's memory)."""
+    sizes: dict[str, str] = {}
+    with open("/proc/self/mountinfo") as f:
+        for line in f:
+            left, _, right = line.partition(" - ")
+            sup = right.split()
+            if sup[:1] == ["tmpfs"] and len(sup) >= 3:
+                size = [o for o in sup[2].split(",") if o.startswith("size=")]
+                if size:
+                    sizes[left.split()[4]] = size[0]
+    return sizes
 
 
 def _drop_privileges(libc: Any, become_sandbox_user: bool) -> None:
@@ -94,7 +112,7 @@ def _private_tmp(libc: Any) -> None:
                 binds.append((point, "ro" in opts))
     old = os.open("/tmp", os.O_PATH | os.O_DIRECTORY)  # the old /tmp, reachable once covered
     try:
-        _mount(libc, "tmpfs", "/tmp", "tmpfs", _MS_NOSUID | _MS_NODEV)
+        _mount(libc, "tmpfs", "/tmp", "tmpfs", _MS_NOSUID | _MS_NODEV, _tmpfs_sizes().get("/tmp"))
         os.chmod("/tmp", 0o1777)
         for point, ro in sorted(binds, key=lambda b: b[0].count("/")):
             src = f"/proc/self/fd/{old}/{point[len('/tmp/'):]}"
@@ -112,11 +130,38 @@ def _private_tmp(libc: Any) -> None:
         os.close(old)
 
 
+def _scratch_mounts() -> list[tuple[str, int]]:
+    """Writable in-memory file systems other than ``/``, ``/dev`` and ``/tmp`` (which
+    :func:`_private_tmp` handles): ``/dev/shm`` under bwrap, any other a sandbox gains. Each is a
+    place one rollout could leave a file for the next, so each child gets fresh ones."""
+    found: list[tuple[str, int]] = []
+    with open("/proc/self/mountinfo") as f:
+        for line in f:
+            left, _, right = line.partition(" - ")
+            parts, fstype = left.split(), right.split()[:1]
+            point, opts = parts[4].replace("\\040", " "), parts[5].split(",")
+            if fstype != ["tmpfs"] or "rw" not in opts:
+                continue
+            if point in ("/", "/dev", "/tmp") or point.startswith(("/tmp/", "/proc")):
+                continue
+            try:
+                mode = os.stat(point).st_mode & 0o7777
+            except OSError:
+                continue
+            found.append((point, mode))
+    return found
+
+
 def _enter_private_namespace(libc: Any, tree_src: str | None) -> None:
-    """In a child that is PID 1 of a fresh PID and mount namespace: make its view private."""
+    """In a child that is PID 1 of a fresh PID, mount and IPC namespace: make its view
+    private."""
     _mount(libc, "none", "/", None, _MS_REC | _MS_PRIVATE)
     _mount(libc, "proc", "/proc", "proc", _MS_NOSUID | _MS_NODEV)
+    sizes = _tmpfs_sizes()
     _private_tmp(libc)
+    for point, mode in _scratch_mounts():
+        _mount(libc, "tmpfs", point, "tmpfs", _MS_NOSUID | _MS_NODEV, sizes.get(point))
+        os.chmod(point, mode)
     if tree_src is not None:
         _mount(libc, tree_src, "/harness", None, _MS_BIND | _MS_REC)
         _mount(libc, "none", "/harness", None,
@@ -144,7 +189,7 @@ def _child(role: str, fd: int, tree: str | None, trees: str, isolate: bool) -> N
         signal.signal(signal.SIGCHLD, signal.SIG_DFL)
         if isolate:
             libc = _libc()
-            _check(libc.unshare(_CLONE_NEWNS | _CLONE_NEWPID), "unshare")
+            _check(libc.unshare(_CLONE_NEWNS | _CLONE_NEWPID | _CLONE_NEWIPC), "unshare")
             pid = os.fork()
             if pid:  # the relay: stays in the zygote's namespace, lives as long as the child
                 os.close(fd)

@@ -19,7 +19,7 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any, ClassVar, Literal
 
 from hevo.core import ExitReason, PluginConfig, PluginError, TaskAgent, Usage
 from pydantic import Field
@@ -239,6 +239,8 @@ class ClaudeAgent(TaskAgent):
     """Claude Code as the task agent."""
 
     name = "claude"
+    requires: ClassVar[tuple[str, ...]] = ("mcp", "uvicorn")
+    extra: ClassVar[str] = "mcp"
 
     class Config(ClaudeSettings):
         max_turns: int | None = Field(None, ge=1, le=10000, description=(

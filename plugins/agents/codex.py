@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any, ClassVar, Literal
 
 from hevo.core import PluginConfig, PluginError, TaskAgent, Usage
 from pydantic import Field
@@ -271,6 +271,8 @@ class CodexAgent(TaskAgent):
     """The Codex CLI as the task agent (the paper's setting: Codex over MCP tools)."""
 
     name = "codex"
+    requires: ClassVar[tuple[str, ...]] = ("mcp", "uvicorn")
+    extra: ClassVar[str] = "mcp"
 
     class Config(CodexSettings):
         sandbox: Sandbox = Field("read-only", description=(

@@ -32,7 +32,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 from hevo.core import (
     Executor,
@@ -86,6 +86,8 @@ def unpack_tree(data: bytes, digest: str) -> Path:
     if dest.is_dir():
         try:
             os.utime(dest)  # in use: kept by _prune
+            if dest.stat().st_mode & 0o755 != 0o755:
+                os.chmod(dest, 0o755)  # unpacked 0700 by an earlier hevo
         except OSError:
             pass
         return dest
@@ -97,6 +99,9 @@ def unpack_tree(data: bytes, digest: str) -> Path:
             tar.extractall(tmp, filter="data")
         else:  # Python < 3.11.4
             tar.extractall(tmp)
+    # mkdtemp makes it 0700: a rollout's sandbox runs as a uid of its own (core/sandbox.py),
+    # which must read the tree it is given
+    os.chmod(tmp, 0o755)
     try:
         os.rename(tmp, dest)
     except OSError:  # another worker of this node won the race
@@ -221,6 +226,8 @@ class RayExecutor(Executor):
     """Runs each rollout as a Ray task with declared resources."""
 
     name = "ray"
+    requires: ClassVar[tuple[str, ...]] = ("ray",)
+    extra: ClassVar[str] = "ray"
 
     class Config(PluginConfig):
         address: str | None = Field(

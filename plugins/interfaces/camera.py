@@ -344,6 +344,8 @@ class CameraInterface(Interface):
     """Rendered camera views with a virtual target gripper, and a controller that executes it."""
 
     name: ClassVar[str] = "camera"
+    requires: ClassVar[tuple[str, ...]] = ("cv2",)
+    extra: ClassVar[str] = "robosuite"
 
     class Config(PluginConfig):
         views: tuple[str, ...] = Field(

@@ -359,6 +359,8 @@ class ViserInterface(Interface):
     Chromium; the controller and perception of the ``camera`` interface."""
 
     name: ClassVar[str] = "viser"
+    requires: ClassVar[tuple[str, ...]] = ("cv2", "viser", "playwright")
+    extra: ClassVar[str] = "viser"
 
     class Config(PluginConfig):
         host: str = Field(

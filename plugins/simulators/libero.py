@@ -292,6 +292,8 @@ class LiberoSimulator(Simulator):
     default composite controller, offscreen rendering, environments reused across cases."""
 
     name: ClassVar[str] = "libero"
+    requires: ClassVar[tuple[str, ...]] = ("mujoco", "robosuite", "libero")
+    extra: ClassVar[str] = "libero"
 
     class Config(PluginConfig):
         suites: tuple[Suite, ...] = Field(

@@ -46,6 +46,11 @@ _DEFAULT_CAMERAS = ("agentview", "frontview", "birdview", "robot0_eye_in_hand")
 Bounds = tuple[tuple[float, float, float], tuple[float, float, float]]
 
 
+MJWARP_INSTALL = ("pip install mujoco==3.9.0 mujoco-warp==3.9.0 warp-lang==1.13.0 on a machine with "
+                  "an NVIDIA GPU, beside hevo[robosuite] (no extra installs it: robosuite's "
+                  "extra pins mujoco 3.3.7); see docs/simulators/mjwarp.md")
+
+
 def require_mjwarp() -> None:
     """Raise a HevoError naming the fix when mujoco-warp cannot be imported."""
     try:
@@ -54,8 +59,7 @@ def require_mjwarp() -> None:
         import warp  # noqa: F401
     except ImportError as e:
         raise HevoError(
-            f"the mjwarp simulator needs mujoco-warp ({e}). Install it with "
-            "pip install 'hevo[mjwarp]' (mujoco==3.9.0 mujoco-warp==3.9.0 warp-lang==1.13.0)"
+            f"the mjwarp simulator needs mujoco-warp ({e}). Fix: {MJWARP_INSTALL}"
         ) from e
     if not mujoco.__version__.startswith("3.9."):
         raise HevoError(f"the mjwarp simulator needs mujoco 3.9.x (mujoco-warp 3.9.0 with "
@@ -261,6 +265,8 @@ class MjwarpSimulator(Simulator):
     """robosuite tasks on mujoco-warp, N worlds per task stepped together."""
 
     name: ClassVar[str] = "mjwarp"
+    requires: ClassVar[tuple[str, ...]] = ("mujoco", "mujoco_warp", "warp")
+    install_hint: ClassVar[str] = MJWARP_INSTALL
 
     class Config(PluginConfig):
         tasks: tuple[TaskName, ...] = Field(

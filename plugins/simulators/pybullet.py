@@ -427,6 +427,8 @@ class PybulletSimulator(Simulator):
     with their own detectors."""
 
     name: ClassVar[str] = "pybullet"
+    requires: ClassVar[tuple[str, ...]] = ("pybullet",)
+    extra: ClassVar[str] = "pybullet"
 
     class Config(PluginConfig):
         tasks: tuple[TaskName, ...] = Field(

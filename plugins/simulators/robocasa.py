@@ -85,6 +85,8 @@ class RobocasaSimulator(Simulator):
     per task reused across cases."""
 
     name: ClassVar[str] = "robocasa"
+    requires: ClassVar[tuple[str, ...]] = ("mujoco", "robosuite", "robocasa")
+    install_hint: ClassVar[str] = INSTALL
 
     class Config(PluginConfig):
         tasks: tuple[str, ...] = Field(

@@ -393,6 +393,8 @@ class RobosuiteSimulator(Simulator):
     across cases."""
 
     name: ClassVar[str] = "robosuite"
+    requires: ClassVar[tuple[str, ...]] = ("mujoco", "robosuite")
+    extra: ClassVar[str] = "robosuite"
 
     class Config(PluginConfig):
         robot: Literal["Panda"] = Field(

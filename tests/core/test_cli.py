@@ -8,7 +8,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from conftest import FakeCampaign
+from conftest import FAKE_HARNESS, FakeCampaign
 from hevo.core.harness import git
 
 Cli = Callable[..., Any]
@@ -125,8 +125,51 @@ def test_init(hevo_cli: Cli, tmp_path: Path) -> None:
 
 
 def test_init_from_a_harness_folder(hevo_cli: Cli, tmp_path: Path) -> None:
-    from conftest import FAKE_HARNESS
-
     res = hevo_cli("init", tmp_path / "f", "--from", FAKE_HARNESS)
     assert res.returncode == 0, res.stderr
     assert "grasp_offset" in (tmp_path / "f" / "harness.yaml").read_text()
+
+
+def _without(tmp: Path, *modules: str) -> dict[str, str]:
+    """An environment in which ``modules`` cannot be imported, as on a machine installed without
+    their extra (a ``sitecustomize`` that blocks them, the way Python does for a missing one)."""
+    site = tmp / "site-without"
+    site.mkdir()
+    (site / "sitecustomize.py").write_text(
+        "import sys\n" + "".join(f"sys.modules[{m!r}] = None\n" for m in modules))
+    return {"PYTHONPATH": str(site)}
+
+
+def test_validate_and_run_name_the_missing_extra(hevo_cli: Cli, tmp_path: Path) -> None:
+    """Installed without the robosuite extra, the quickstart is not 'ok': validate and run both
+    stop before any rollout with the module and the install command, and nothing is written."""
+    root = Path(__file__).resolve().parents[2]
+    env = _without(tmp_path, "robosuite")
+    spec = root / "examples" / "quickstart.yaml"
+    res = hevo_cli("validate", spec, env=env)
+    assert res.returncode == 2, (res.stdout, res.stderr)
+    assert "simulator 'robosuite' needs the Python module 'robosuite', which is not installed" \
+        in res.stderr
+    assert "pip install 'hevo[robosuite]'" in res.stderr and "ok" not in res.stdout
+    out = tmp_path / "run"
+    res = hevo_cli("run", spec, "--set", f"results_dir={out}",
+                   "--set", f"harness.repo={tmp_path / 'harness'}", env=env)
+    assert res.returncode == 2 and "pip install 'hevo[robosuite]'" in res.stderr, res.stderr
+    assert not (out / "rollouts").exists()
+    # the same spec with the module importable validates
+    assert hevo_cli("validate", spec).returncode == 0
+
+
+def test_a_plugin_module_that_breaks_on_import_is_named(
+        hevo_cli: Cli, tmp_path: Path, fake_campaign: Callable[..., FakeCampaign]) -> None:
+    """A module that is there but fails to import (a broken build, a wrong mujoco) is told apart
+    from a missing one, with the error it raised."""
+    site = tmp_path / "site"
+    (site / "ray").mkdir(parents=True)
+    (site / "ray" / "__init__.py").write_text("raise RuntimeError('built for another CPU')\n")
+    c = fake_campaign(executor={"type": "ray"})
+    res = hevo_cli("validate", c.spec_path, env={"PYTHONPATH": str(site)})
+    assert res.returncode == 2, res.stdout
+    assert "executor 'ray' needs the Python module 'ray', which fails to import " \
+           "(RuntimeError: built for another CPU)" in res.stderr
+    assert "pip install 'hevo[ray]'" in res.stderr

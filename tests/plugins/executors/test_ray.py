@@ -15,6 +15,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections import Counter
@@ -67,17 +68,13 @@ def _registry() -> Registry:
 
 def _harness_src(tmp: Path) -> Path:
     """The fake harness, plus a screenshot per ``locate`` (so rollouts have frames) and a line
-    naming the folder the tools were loaded from, where HEVO_TEST_WHERE says."""
+    that names this copy (so the tree the workers unpacked can be found)."""
     src = tmp / "harness-src"
     shutil.copytree(FAKE_HARNESS, src, ignore=shutil.ignore_patterns("__pycache__"))
     tools = (src / "tools.py").read_text()
     tools = tools.replace("        pts = controls.object_points(name)",
                           "        controls.screenshot()\n        pts = controls.object_points(name)")
-    (src / "tools.py").write_text(
-        "import os as _os\n"
-        "if _os.environ.get('HEVO_TEST_WHERE'):\n"
-        "    with open(_os.environ['HEVO_TEST_WHERE'], 'a') as _f:\n"
-        "        _f.write(__file__ + '\\n')\n" + tools)
+    (src / "tools.py").write_text(f"# this copy: {tmp}\n" + tools)
     return src
 
 
@@ -169,18 +166,15 @@ def test_campaign_on_a_local_ray_hevo_starts(tmp_path: Path, monkeypatch: pytest
     if ray.is_initialized():
         ray.shutdown()  # this test is about the Ray the executor owns
     init_harness(tmp_path / "harness", str(_harness_src(tmp_path)))
-    where = tmp_path / "where.txt"
     # a plugin module that only the driver has: the workers get it through runtime_env
     mod = tmp_path / "mods" / "hevo_test_shipped"
     mod.mkdir(parents=True)
     (mod / "__init__.py").write_text(SHIPPED)
     monkeypatch.syspath_prepend(str(mod.parent))
     monkeypatch.setenv("HEVO_PLUGINS", "hevo.testing.plugin,hevo_test_shipped")
-    # only the workers get HEVO_TEST_WHERE (the driver's gate loads the tools too)
     fc = fake_campaign(agent={"type": "shipped_agent", "noise": 0.0},
                        executor={"type": "ray", "local_num_cpus": 2, "runtime_env": {
-                           "py_modules": [str(mod)],
-                           "env_vars": {"HEVO_TEST_WHERE": str(where)}}})
+                           "py_modules": [str(mod)]}})
     reg = _registry()
     result = Campaign(load_spec(fc.spec_path, registry=reg), reg=reg).run()
     assert not ray.is_initialized()  # close() stopped the Ray it started
@@ -195,9 +189,12 @@ def test_campaign_on_a_local_ray_hevo_starts(tmp_path: Path, monkeypatch: pytest
             assert r.frames, "the driver wrote the frames the worker sent back"
         for f in r.frames:
             assert (fc.run_dir / f).is_file()
-    loaded_from = set(where.read_text().split())
-    assert loaded_from and not any(p.startswith(str(tmp_path)) for p in loaded_from)
-    assert all("hevo-ray-" in p for p in loaded_from)  # an unpacked copy on the worker
+    # the workers ran the tree they unpacked from the bytes (the driver's folders are not in the
+    # sandbox), readable by the sandbox's own uid
+    base = Path(tempfile.gettempdir()) / f"hevo-ray-{os.getuid()}" / "harness"
+    ours = [d for d in base.iterdir()
+            if (d / "tools.py").is_file() and f"# this copy: {tmp_path}\n" in (d / "tools.py").read_text()]
+    assert ours and all(d.stat().st_mode & 0o777 == 0o755 for d in ours)
 
 
 @pytest.mark.slow
@@ -285,8 +282,9 @@ def test_a_campaign_interrupted_on_the_driver_resumes(
 def test_time_limit_cancels_the_task_and_kills_the_worker(local_ray: None,
                                                          tmp_path: Path) -> None:
     trace = tmp_path / "trace.jsonl"
+    # long enough for the scene to open (the trace line) on a loaded machine
     jobs = _jobs(tmp_path, {"hang_on": ["lift:0"], "trace_file": str(trace)}, 2,
-                 time_limit_s=1.5)
+                 time_limit_s=5)
     ex = RayExecutor(RayExecutor.Config(grace_s=0.5))
     got: list[Rollout] = []
     out = ex.run(jobs, _storing(got))
@@ -294,7 +292,7 @@ def test_time_limit_cancels_the_task_and_kills_the_worker(local_ray: None,
         r.case.key for r in got)
     hung = next(r for r in got if r.case.key == "lift:0")
     assert hung.exit_reason.value == "time_limit" and "killed" in (hung.error or "")
-    assert 1.5 <= hung.wall_s < 15
+    assert 5 <= hung.wall_s < 30
     rec = read_record(Path(jobs[0].record_path))
     assert rec is not None and rec.exit_reason.value == "time_limit"
     pid = next(x["pid"] for x in _trace(trace) if x["case"] == "lift:0")

@@ -637,7 +637,7 @@ def test_a_campaign_with_the_viser_interface_two_workers_sharing_a_browser(
         rollouts = [json.loads(r.read_text()) for r in records]
         assert len(rollouts) >= 4, records  # round 0's champion, then a challenger a round
         assert {r["case"]["seed"] for r in rollouts} == {0, 1}
-        pictures = 0
+        pictures, with_target = 0, 0
         for r in rollouts:
             assert r["exit_reason"] == "done", (r["exit_reason"], r.get("error"))
             # the detector decides: a lifted cube is a held one (the agent's claim counts not)
@@ -653,9 +653,12 @@ def test_a_campaign_with_the_viser_interface_two_workers_sharing_a_browser(
                 img = decode(f.read_bytes())
                 assert img.shape == (256, 256, 3)  # the baseline harness's size
                 px = _gui_pixels(img)
-                assert px["white"] > 0.3 and px["magenta"] >= 10 and px["grid"] > 0.002, px
+                assert px["white"] > 0.3 and px["grid"] > 0.002, px
                 pictures += 1
+                with_target += px["magenta"] >= 10
         assert pictures >= 4, f"only {pictures} pictures kept"
+        # the target gripper is drawn, though in a frame it can be behind the arm or out of view
+        assert with_target >= pictures / 2, f"target gripper in {with_target} of {pictures}"
         journal = [json.loads(line) for line in
                    (tmp_path / "run" / "journal.jsonl").read_text().splitlines()]
         assert sum(1 for e in journal if e.get("event") == "round") >= 2

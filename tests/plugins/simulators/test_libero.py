@@ -155,7 +155,7 @@ def test_example_specs_validate() -> None:
     kinds = {c.task.split("/")[0] for c in mixed.train_set().cases}
     assert kinds == {"robosuite", "libero"}
     sizes = {}
-    for path in sorted((root / "paper").glob("*.yaml")):
+    for path in sorted((root / "paper").glob("train-*.yaml")):
         spec = load_spec(path, registry=reg)
         train, held = spec.train_set(), spec.heldout_set()
         assert held is not None and len(held.cases) == 100
