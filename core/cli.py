@@ -145,6 +145,13 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("\ninterrupted; run the same command again to resume", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # the reader stopped reading (`hevo plugins | head`): no traceback, and none again when
+        # Python flushes stdout at exit (the recipe of the signal module's docs)
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
 
 
 # --------------------------------------------------------------------------- commands
@@ -212,16 +219,25 @@ def cmd_status(args: argparse.Namespace) -> int:
     return 0
 
 
-def _console() -> Any:
+def _console(full_when_piped: bool = False) -> Any:
     """A console for tables: the terminal's width, or unlimited when piped (rich would cut a
-    pipe's lines to 80 columns); ``COLUMNS`` still wins when set."""
+    pipe's lines to 80 columns); ``COLUMNS`` still wins when set, unless ``full_when_piped``
+    (a table another program reads, whose cells must never be cut)."""
     import os
 
     from rich.console import Console
 
     probe = Console()
-    wide = not probe.is_terminal and not os.environ.get("COLUMNS")
+    wide = not probe.is_terminal and (full_when_piped or not os.environ.get("COLUMNS"))
     return Console(highlight=False, width=100_000 if wide else None)
+
+
+def _summary(cls: type) -> str:
+    """The first paragraph of a plugin class's docstring, on one line."""
+    import inspect
+
+    doc = inspect.getdoc(cls) or ""
+    return " ".join(doc.split("\n\n", 1)[0].split())
 
 
 def cmd_plugins(args: argparse.Namespace) -> int:
@@ -234,14 +250,20 @@ def cmd_plugins(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps([{"kind": i.kind, "name": i.name, "distribution": i.distribution,
                            "version": i.version, "source": i.source,
-                           "class": f"{i.cls.__module__}.{i.cls.__qualname__}"} for i in infos],
-                         indent=2))
+                           "class": f"{i.cls.__module__}.{i.cls.__qualname__}",
+                           "description": _summary(i.cls), "requires": list(i.cls.requires),
+                           "extra": i.cls.extra or None} for i in infos], indent=2))
         return 0
-    t = Table("kind", "name", "distribution", "version", "source")
+    t = Table()
+    t.add_column("kind")
+    # a name is what a spec's `type:` takes: never cut, even in a narrow terminal
+    t.add_column("name", no_wrap=True, min_width=max((len(i.name) for i in infos), default=4))
+    for header in ("distribution", "version", "source"):
+        t.add_column(header)
     for info in infos:
         t.add_row(KIND_LABEL.get(info.kind, info.kind), info.name, info.distribution,
                   info.version, info.source)
-    c: Console = _console()
+    c: Console = _console(full_when_piped=True)
     c.print(t)
     return 0
 

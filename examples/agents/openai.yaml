@@ -3,7 +3,7 @@
 # robosuite's Lift, Stack and Square with the viser interface (the paper's browser 3D GUI) and the
 # shipped baseline harness.
 #
-#   pip install 'hevo[robosuite,mcp,viser]'; apt-get install -y chromium
+#   pip install 'hevo[robosuite,mcp,viser,openai]'; apt-get install -y chromium
 #   npm install -g @openai/codex@0.172.0          # for the optimizer
 #   export OPENAI_API_KEY=sk-...
 #   hevo run examples/agents/openai.yaml

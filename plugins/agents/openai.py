@@ -5,21 +5,21 @@ prompt is the system message, the task the first user message, every harness too
 Each model response is a turn on the timeline with its token usage; each tool call goes through
 the session. Pictures a tool returns are sent as image content (a user message after the tool
 results, the form every vision model accepts), and only the newest ``keep_images`` stay in the
-context. Rate limits (429), overload and transient server errors are retried with exponential
-backoff (``Retry-After`` honoured) within the rollout's time limit. Only the standard library is
-used, so any endpoint that speaks chat completions works: OpenAI, vLLM, Ollama, LM Studio,
-OpenRouter, a gateway.
+context. Requests go through the official ``openai`` SDK (the ``openai`` extra), pointed at any
+``base_url`` that speaks chat completions: OpenAI, vLLM, Ollama, LM Studio, OpenRouter, a gateway.
+The SDK retries rate limits (429), overload, server errors, timeouts and dropped connections, with
+this agent's backoff (``Retry-After`` honoured) and never past the rollout's time limit.
 """
 
 from __future__ import annotations
 
 import base64
+import concurrent.futures
 import json
+import math
 import random
-import time
-import urllib.error
-import urllib.request
-from typing import TYPE_CHECKING, Any, Literal
+from http import HTTPStatus
+from typing import TYPE_CHECKING, Any, ClassVar, Literal
 
 from hevo.core import ExitReason, PluginConfig, PluginError, TaskAgent, Usage
 from pydantic import Field
@@ -30,7 +30,6 @@ if TYPE_CHECKING:
     from hevo.core import AgentSession
 
 MIME = {"png": "image/png", "jpg": "image/jpeg", "jpeg": "image/jpeg", "webp": "image/webp"}
-RETRY_STATUS = frozenset({408, 409, 425, 429, 500, 502, 503, 504, 520, 522, 524, 529})
 
 DEFAULT_USER_PROMPT = (
     "# Your task\n\n{instruction}\n\n"
@@ -47,6 +46,8 @@ class OpenAIAgent(TaskAgent):
     """Any chat-completions model as the task agent."""
 
     name = "openai"
+    requires: ClassVar[tuple[str, ...]] = ("openai",)
+    extra: ClassVar[str] = "openai"
 
     class Config(PluginConfig):
         model: str = Field(min_length=1, description="Model name the endpoint serves.")
@@ -85,9 +86,11 @@ class OpenAIAgent(TaskAgent):
             "Times the model is told to go on when it answers without a tool call before the "
             "episode ended (0: such an answer ends the rollout, as with the CLI agents)."))
         request_timeout_s: float = Field(300.0, gt=0, le=3600, description=(
-            "Seconds one request may take (capped by the rollout's time left)."))
+            "Seconds one request may take (capped by the rollout's time left); a request that "
+            "times out is retried."))
         max_retries: int = Field(6, ge=0, le=100, description=(
-            "Retries of a request on 429, overload, 5xx and connection errors."))
+            "Retries of a request (by the openai SDK) on 408, 409, 429, 5xx, timeouts and "
+            "connection errors."))
         backoff_s: float = Field(1.0, gt=0, le=600, description=(
             "First retry delay; it doubles each retry (with jitter), or follows Retry-After."))
         backoff_max_s: float = Field(60.0, gt=0, le=3600, description="Longest retry delay.")
@@ -112,7 +115,16 @@ class OpenAIAgent(TaskAgent):
     def run(self, session: AgentSession) -> None:
         c = self.config
         key = api_key(c.api_key_env, "openai")
-        rng = random.Random(session.seed)
+        retries = [0]
+        client = self._client(key, session, random.Random(session.seed), retries)
+        try:
+            self._loop(session, client, key, retries)
+        finally:
+            client.close()
+
+    def _loop(self, session: AgentSession, client: Any, key: str | None,
+              retries: list[int]) -> None:
+        c = self.config
         tools = [{"type": "function", "function": {"name": t["name"],
                                                    "description": t["description"],
                                                    "parameters": t["input_schema"]}}
@@ -133,8 +145,9 @@ class OpenAIAgent(TaskAgent):
                 session.end(ExitReason.turn_limit, f"{cap} model responses without the episode "
                             "ending (max_model_turns)")
                 return
-            body: dict[str, Any] = {"model": c.model, "messages": messages, "tools": tools,
-                                    **c.extra_body}
+            body: dict[str, Any] = {"model": c.model, "messages": messages, "tools": tools}
+            if c.extra_body:
+                body["extra_body"] = c.extra_body
             if c.temperature is not None:
                 body["temperature"] = c.temperature
             if c.max_tokens is not None:
@@ -143,7 +156,7 @@ class OpenAIAgent(TaskAgent):
                 body["reasoning_effort"] = c.reasoning_effort
             if c.parallel_tool_calls is not None:
                 body["parallel_tool_calls"] = c.parallel_tool_calls
-            reply = self._complete(body, key, session, rng)
+            reply = self._complete(client, body, key, session, retries)
             if reply is None:  # time ran out while waiting or backing off
                 session.end(ExitReason.time_limit, "rollout time limit reached while waiting for "
                             "the model")
@@ -204,48 +217,116 @@ class OpenAIAgent(TaskAgent):
                 messages.append({"role": "user", "content": pictures})
             _trim_images(messages, c.keep_images)
 
-    # ------------------------------------------------------------------ HTTP
-    def _complete(self, body: dict[str, Any], key: str | None, session: AgentSession,
-                  rng: random.Random) -> dict[str, Any] | None:
+    # ------------------------------------------------------------------ the SDK
+    def _client(self, key: str | None, session: AgentSession, rng: random.Random,
+                retries: list[int]) -> Any:
+        """An ``openai.OpenAI`` client for this rollout: the SDK retries (408, 409, 429, 5xx,
+        connection errors, timeouts; ``Retry-After`` first) with hevo's backoff, and each retry
+        is an error on the timeline (and counted in ``retries[0]``); a retry whose wait would
+        outlast the rollout is cancelled."""
+        import openai
+
+        c = self.config
+
+        class Client(openai.OpenAI):
+            # The SDK's backoff is fixed (0.5 s doubling to 8 s, unseeded jitter): hevo's is the
+            # spec's (backoff_s doubling, capped at backoff_max_s) with jitter from the rollout's
+            # seed, so a rerun waits alike. (A private hook of the SDK, hence the exact pin.)
+            def _calculate_retry_timeout(self, remaining_retries: int, options: Any,
+                                         response_headers: Any = None) -> float:
+                hint = self._parse_retry_after_header(response_headers)
+                if hint is not None and math.isfinite(hint) and hint >= 0:
+                    return min(hint, c.backoff_max_s)
+                n = options.get_max_retries(self.max_retries) - remaining_retries
+                return float(min(c.backoff_s * 2 ** min(n, 60) * (0.5 + rng.random()),
+                                 c.backoff_max_s))
+
+        def on_retry(ev: openai.RetryEvent) -> None:
+            retries[0] += 1
+            problem = {"http": f"HTTP {ev.status_code} {_phrase(ev.status_code)}".rstrip(),
+                       "timeout": "request timed out",
+                       "connection": "connection failed"}.get(ev.reason, ev.reason)
+            if ev.planned_delay >= session.time_left():
+                session.record_error(f"model API {problem}; no time left to retry")
+                raise concurrent.futures.CancelledError  # the SDK stops retrying on it
+            session.record_error(f"model API {problem}; retry {ev.attempt}/"
+                                 f"{ev.max_attempts - 1} in {ev.planned_delay:.1f} s")
+
+        # no key: a placeholder the SDK wants, and the Authorization header omitted per request
+        return Client(api_key=key or "unused", base_url=c.base_url.rstrip("/"),
+                      default_headers=c.headers or None, max_retries=c.max_retries,
+                      timeout=c.request_timeout_s, on_retry=on_retry)
+
+    def _complete(self, client: Any, kwargs: dict[str, Any], key: str | None,
+                  session: AgentSession, retries: list[int]) -> dict[str, Any] | None:
+        """One chat completion (the SDK retrying), as a dict; None when the rollout's time ran
+        out first. A refusal or the last failure raises :class:`ModelApiError` with the fix."""
+        import openai
+
         c = self.config
         url = c.base_url.rstrip("/") + "/chat/completions"
-        headers = {"content-type": "application/json", "accept": "application/json",
-                   **c.headers}
-        if key:
-            headers["authorization"] = f"Bearer {key}"
-        data = json.dumps(body).encode()
-        for attempt in range(c.max_retries + 1):
-            left = session.time_left()
-            if left <= 0:
+        left = session.time_left()
+        if left <= 0:
+            return None
+        timeout = min(c.request_timeout_s, left)
+        retries[0] = 0
+        try:
+            reply = client.chat.completions.create(
+                **kwargs, timeout=timeout,
+                extra_headers=None if key else {"Authorization": openai.omit})
+        except concurrent.futures.CancelledError:  # no time left to retry (see on_retry)
+            return None
+        except openai.APIStatusError as e:
+            detail = _error_detail(e)
+            if e.status_code in (401, 403):
+                env = c.api_key_env
+                fix = (f"the key in ${env} was refused; fix: export {env}=<a key this endpoint "
+                       "accepts>, or set `api_key_env:` to the variable that holds it"
+                       if env else "the endpoint wants an API key and `api_key_env` is null; "
+                       "fix: set `api_key_env:` to the variable that holds the key")
+                raise ModelApiError(f"{url} answered HTTP {e.status_code}: {detail}; {fix}"
+                                    ) from None
+            raise ModelApiError(f"{url} answered HTTP {e.status_code}: {detail}"
+                                f"{_after(retries)}") from None
+        except openai.APITimeoutError:
+            if session.time_left() <= 0:
                 return None
-            retry_after: float | None = None
-            try:
-                req = urllib.request.Request(url, data=data, headers=headers, method="POST")
-                with urllib.request.urlopen(req, timeout=min(c.request_timeout_s, left)) as r:
-                    return dict(json.loads(r.read()))
-            except urllib.error.HTTPError as e:
-                detail = _error_text(e)
-                if e.code not in RETRY_STATUS:
-                    raise ModelApiError(f"{url} answered HTTP {e.code}: {detail}") from None
-                problem = f"HTTP {e.code}: {detail}"
-                retry_after = _retry_after(e.headers.get("retry-after"))
-            except OSError as e:  # URLError, timeouts, refused or reset connections
-                reason = getattr(e, "reason", e)
-                problem = f"{type(reason).__name__}: {reason}"
-            except ValueError as e:
-                problem = f"the reply is not JSON: {e}"
-            if attempt >= c.max_retries:
-                raise ModelApiError(f"{url} failed {attempt + 1} time(s); last: {problem}")
-            delay = retry_after if retry_after is not None else \
-                c.backoff_s * 2 ** attempt * (0.5 + rng.random())
-            delay = min(delay, c.backoff_max_s)
-            if delay >= session.time_left():
-                session.record_error(f"model API {problem}; no time left to retry")
-                return None
-            session.record_error(f"model API {problem}; retry {attempt + 1}/{c.max_retries} in "
-                                 f"{delay:.1f} s")
-            time.sleep(delay)
-        return None
+            raise ModelApiError(f"{url}: no answer within {timeout:g} s (request_timeout_s, "
+                                f"capped by the rollout's time left){_after(retries)}") from None
+        except openai.APIConnectionError as e:
+            cause = e.__cause__ or e
+            raise ModelApiError(f"{url}: cannot connect ({type(cause).__name__}: {cause}"
+                                f"){_after(retries)}; fix: check `base_url` and that the endpoint "
+                                "is up") from None
+        except openai.OpenAIError as e:  # a reply the SDK cannot read, say
+            raise ModelApiError(f"{url}: {type(e).__name__}: {clip(str(e), 500)}") from None
+        return dict(reply.model_dump(mode="json", exclude_none=True))
+
+
+def _phrase(status: int | None) -> str:
+    try:
+        return HTTPStatus(status or 0).phrase
+    except ValueError:
+        return ""
+
+
+def _after(retries: list[int]) -> str:
+    """', after N attempts' for a request the SDK retried."""
+    return f", after {retries[0] + 1} attempts" if retries[0] else ""
+
+
+def _error_detail(e: Any) -> str:
+    """The endpoint's own error message (``{"error": {"message": ...}}``), else its reply text."""
+    body = e.body
+    if isinstance(body, dict):
+        err = body.get("error", body)
+        if isinstance(err, dict) and err.get("message"):
+            return clip(str(err["message"]), 500)
+    try:
+        text = e.response.text
+    except Exception:
+        text = ""
+    return clip(text or str(e.message), 500)
 
 
 def _content_text(content: Any) -> str:
@@ -262,29 +343,6 @@ def _usage(u: dict[str, Any]) -> Usage:
     reasoning = (u.get("completion_tokens_details") or {}).get("reasoning_tokens") or 0
     return usage_of(u.get("prompt_tokens") or 0, cached, u.get("completion_tokens") or 0,
                     reasoning)
-
-
-def _retry_after(value: str | None) -> float | None:
-    if not value:
-        return None
-    try:
-        return max(0.0, float(value))
-    except ValueError:
-        return None
-
-
-def _error_text(e: urllib.error.HTTPError) -> str:
-    try:
-        raw = e.read().decode("utf-8", "replace")
-    except OSError:
-        return str(e.reason)
-    try:
-        err = json.loads(raw).get("error")
-        if isinstance(err, dict):
-            return clip(str(err.get("message") or err), 500)
-    except (ValueError, AttributeError):
-        pass
-    return clip(raw or str(e.reason), 500)
 
 
 def _trim_images(messages: list[dict[str, Any]], keep: int) -> None:

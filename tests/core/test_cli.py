@@ -1,5 +1,5 @@
 """The ``hevo`` console script, run as installed (subprocess): help, plugins, schema, status,
-init. Its start-up time is measured in benchmarks/bench_cli.py, not asserted here."""
+init, try. Its start-up time is measured in benchmarks/bench_cli.py, not asserted here."""
 
 from __future__ import annotations
 
@@ -50,6 +50,31 @@ def test_plugins(hevo_cli: Cli) -> None:
     assert {"champion_challenger", "paired_test", "unconditional", "local", "fake",
             "fake_agent", "fake_opt"} <= names
     assert "task agent" in res.stdout and "(HEVO_PLUGINS)" in res.stdout
+
+
+def test_plugins_piped_prints_whole_names(hevo_cli: Cli) -> None:
+    """Read by another program (stdout a pipe), no cell is cut, even with a narrow COLUMNS."""
+    res = hevo_cli("plugins", env={"COLUMNS": "40"})
+    assert res.returncode == 0, res.stderr
+    assert "…" not in res.stdout
+    for name in ("champion_challenger", "unconditional", "hevo.plugins.builtin", "(HEVO_PLUGINS)"):
+        assert name in res.stdout
+
+
+def test_plugins_json(hevo_cli: Cli) -> None:
+    res = hevo_cli("plugins", "--json", env={"COLUMNS": "40"})
+    assert res.returncode == 0, res.stderr
+    rows = json.loads(res.stdout)
+    by = {(r["kind"], r["name"]): r for r in rows}
+    assert {("selector", "champion_challenger"), ("agent", "fake_agent"),
+            ("executor", "local")} <= set(by)
+    assert all(set(r) >= {"kind", "name", "distribution", "version", "source", "class",
+                          "description", "requires", "extra"} for r in rows)
+    cc = by["selector", "champion_challenger"]
+    assert cc["distribution"] == "hevo" and cc["source"] == "hevo.plugins.builtin"
+    assert cc["description"].startswith("Promote iff") and "\n" not in cc["description"]
+    assert by["agent", "openai"]["requires"] == ["openai"]
+    assert by["agent", "openai"]["extra"] == "openai" and cc["extra"] is None
 
 
 def test_schema(hevo_cli: Cli) -> None:
@@ -158,6 +183,39 @@ def test_validate_and_run_name_the_missing_extra(hevo_cli: Cli, tmp_path: Path) 
     assert not (out / "rollouts").exists()
     # the same spec with the module importable validates
     assert hevo_cli("validate", spec).returncode == 0
+
+
+def test_validate_names_the_openai_extra(hevo_cli: Cli, tmp_path: Path,
+                                        fake_campaign: Callable[..., FakeCampaign]) -> None:
+    c = fake_campaign(agent={"type": "openai", "model": "m", "api_key_env": None})
+    res = hevo_cli("validate", c.spec_path, env=_without(tmp_path, "openai"))
+    assert res.returncode == 2, res.stdout
+    assert "task agent 'openai' needs the Python module 'openai', which is not installed" \
+        in res.stderr and "pip install 'hevo[openai]'" in res.stderr
+    assert hevo_cli("validate", c.spec_path).returncode == 0
+
+
+def test_try_with_relative_paths(hevo_cli: Cli, tmp_path: Path,
+                                 fake_campaign: Callable[..., FakeCampaign]) -> None:
+    """``--out`` and a ``--harness`` folder relative to the working directory, which is neither
+    the spec's folder nor the harness repository's."""
+    import shutil
+
+    c = fake_campaign(tmp_path / "campaign")
+    cwd = tmp_path / "elsewhere"
+    shutil.copytree(FAKE_HARNESS, cwd / "my-harness",
+                    ignore=shutil.ignore_patterns("__pycache__"))
+    res = hevo_cli("try", c.spec_path, "--case", "lift:3", "--out", "out", cwd=cwd)
+    assert res.returncode == 0, res.stderr
+    assert "lift:3:" in res.stdout and "Traceback" not in res.stderr
+    record = json.loads((cwd / "out" / "rollouts" / "try" / "lift__3.json").read_text())
+    assert record["case"] == {"task": "lift", "seed": 3} and record["error"] is None
+    assert [p.name for p in (cwd / "out" / "trees").iterdir()] == [record["tree"]]
+    res = hevo_cli("try", Path("..") / "campaign" / "spec.yaml", "--case", "lift:3",
+                   "--out", "out2", "--harness", "my-harness", cwd=cwd)
+    assert res.returncode == 0, res.stderr
+    assert (cwd / "out2" / "rollouts" / "try" / "lift__3.json").is_file()
+    assert c.git("status", "--porcelain") == ""  # the campaign's repository is untouched
 
 
 def test_a_plugin_module_that_breaks_on_import_is_named(

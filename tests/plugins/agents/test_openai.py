@@ -1,8 +1,10 @@
-"""Task agent ``openai``: the chat-completions tool loop against a scripted local server.
+"""Task agent ``openai``: the chat-completions tool loop, through the openai SDK, against a
+scripted local server that speaks the real protocol.
 
 The scripted model drives the shipped baseline harness in the fake world (pictures included),
-and the server misbehaves on purpose: rate limits and overload (retried with backoff), a
-request it refuses, a stall (the rollout's time limit), malformed tool arguments.
+and the server misbehaves on purpose: rate limits and overload (the SDK retries them with the
+agent's backoff), a request it refuses, a refused API key, a request that times out, a stall
+(the rollout's time limit), malformed tool arguments.
 """
 
 from __future__ import annotations
@@ -44,8 +46,10 @@ def api_key(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("HEVO_TEST_KEY", "sk-local")
 
 
-def agent(server: ChatServer, **over: Any) -> OpenAIAgent:
-    cfg = {"model": "local-vlm", "base_url": server.base_url, "api_key_env": "HEVO_TEST_KEY",
+def agent(server: ChatServer | str, **over: Any) -> OpenAIAgent:
+    """The agent pointed at ``server`` (or at a base URL)."""
+    base_url = server if isinstance(server, str) else server.base_url
+    cfg = {"model": "local-vlm", "base_url": base_url, "api_key_env": "HEVO_TEST_KEY",
            "backoff_s": 0.01, "backoff_max_s": 0.05, **over}
     return OpenAIAgent(OpenAIAgent.Config(**cfg))
 
@@ -94,24 +98,86 @@ def test_rate_limits_and_overload_are_retried(tmp_path: Path) -> None:
     with loopback_only(), ChatServer(script) as srv:
         r = run_with(job(tmp_path), *WORLD, agent(srv))
     assert r.exit_reason == ExitReason.done, r.error
-    retries = [e.text for e in r.timeline if e.kind == "error"]
-    assert len(retries) == 3 and "HTTP 429: slow down; retry 1/6" in retries[0]
+    retries = [e.text.rsplit(" in ", 1)[0] for e in r.timeline if e.kind == "error"]
+    assert retries == ["model API HTTP 429 Too Many Requests; retry 1/6",
+                       "model API HTTP 503 Service Unavailable; retry 2/6",
+                       "model API HTTP 500 Internal Server Error; retry 3/6"]
+    assert len(srv.requests) == 5
     assert r.usage.input_tokens == 2100 and r.usage.cached_input_tokens == 1800
     assert r.usage.output_tokens == 25
+
+
+def test_retries_wait_for_retry_after_and_the_backoff(tmp_path: Path) -> None:
+    script = [Fail(429, retry_after=0.4), Fail(500), Turn(calls=[Call("end")])]
+    with loopback_only(), ChatServer(script) as srv:
+        r = run_with(job(tmp_path), *WORLD, agent(srv, backoff_s=0.2, backoff_max_s=5))
+    assert r.exit_reason == ExitReason.done, r.error
+    t = [ex.t for ex in srv.requests]
+    assert t[1] - t[0] >= 0.4  # the server's Retry-After
+    assert t[2] - t[1] >= 0.2 * 2 * 0.5  # the second retry: backoff_s doubled, jitter >= 0.5
+    waits = [e.text for e in r.timeline if e.kind == "error"]
+    assert waits[0].endswith("retry 1/6 in 0.4 s"), waits
 
 
 def test_a_refused_request_crashes_the_rollout(tmp_path: Path) -> None:
     with loopback_only(), ChatServer([Fail(400, "model not found")]) as srv:
         r = run_with(job(tmp_path), *WORLD, agent(srv))
     assert r.exit_reason == ExitReason.agent_crash
-    assert "HTTP 400: model not found" in (r.error or "")
+    assert "/v1/chat/completions answered HTTP 400: model not found" in (r.error or "")
     assert len(srv.requests) == 1
 
 
+def test_a_refused_api_key_names_its_variable(tmp_path: Path) -> None:
+    with loopback_only(), ChatServer([Fail(401, "Incorrect API key provided")]) as srv:
+        r = run_with(job(tmp_path), *WORLD, agent(srv))
+    assert r.exit_reason == ExitReason.agent_crash and len(srv.requests) == 1
+    assert "HTTP 401: Incorrect API key provided" in (r.error or "")
+    assert "the key in $HEVO_TEST_KEY was refused" in (r.error or "")
+    assert "export HEVO_TEST_KEY=" in (r.error or "")
+
+
+def test_an_endpoint_without_a_key_gets_no_authorization(tmp_path: Path) -> None:
+    with loopback_only(), ChatServer([Turn(calls=[Call("end")])]) as srv:
+        r = run_with(job(tmp_path), *WORLD, agent(srv, api_key_env=None, headers={"x-team": "a"}))
+    assert r.exit_reason == ExitReason.done, r.error
+    assert "authorization" not in srv.requests[0].headers
+    assert srv.requests[0].headers["x-team"] == "a"
+
+
 def test_retries_run_out(tmp_path: Path) -> None:
-    with loopback_only(), ChatServer(lambda ex: Fail(502)) as srv:
+    with loopback_only(), ChatServer(lambda ex: Fail(502, "bad gateway")) as srv:
         r = run_with(job(tmp_path), *WORLD, agent(srv, max_retries=2))
     assert r.exit_reason == ExitReason.agent_crash and len(srv.requests) == 3
+    assert "answered HTTP 502: bad gateway, after 3 attempts" in (r.error or "")
+
+
+def test_a_timed_out_request_is_retried(tmp_path: Path) -> None:
+    script = [Stall(seconds=5), Turn(calls=[Call("end")])]
+    with loopback_only(), ChatServer(script) as srv:
+        r = run_with(job(tmp_path), *WORLD, agent(srv, request_timeout_s=0.5))
+    assert r.exit_reason == ExitReason.done, r.error
+    assert len(srv.requests) == 2 and srv.requests[1].t - srv.requests[0].t >= 0.5
+    assert [e.text for e in r.timeline if e.kind == "error"] == [
+        "model API request timed out; retry 1/6 in 0.0 s"]
+
+
+def test_an_endpoint_that_is_not_there(tmp_path: Path) -> None:
+    with loopback_only(), ChatServer([]) as srv:
+        base = srv.base_url
+    with loopback_only():  # the port is free again: connections are refused
+        r = run_with(job(tmp_path), *WORLD, agent(base, max_retries=1))
+    assert r.exit_reason == ExitReason.agent_crash
+    assert "cannot connect" in (r.error or "") and "after 2 attempts" in (r.error or "")
+    assert "fix: check `base_url`" in (r.error or "")
+    retries = [e.text for e in r.timeline if e.kind == "error"]
+    assert retries[0].startswith("model API connection failed; retry 1/1"), retries
+
+
+def test_a_request_that_times_out_for_good(tmp_path: Path) -> None:
+    with loopback_only(), ChatServer([Stall(seconds=5)]) as srv:
+        r = run_with(job(tmp_path), *WORLD, agent(srv, request_timeout_s=0.5, max_retries=0))
+    assert r.exit_reason == ExitReason.agent_crash and len(srv.requests) == 1
+    assert "no answer within 0.5 s (request_timeout_s" in (r.error or "")
 
 
 def test_a_stalled_server_ends_at_the_time_limit(tmp_path: Path) -> None:
