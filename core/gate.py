@@ -48,7 +48,6 @@ PYTEST_FILES = ("conftest.py", "pytest.ini", ".pytest.ini", "pytest.toml", ".pyt
                 "tox.ini", "setup.cfg", "pyproject.toml")
 
 #: limit on the load check (import + build_tools: heavy imports such as robosuite take a while)
-LOAD_TIMEOUT_S = 120.0
 
 #: where the export is bound inside the sandbox
 SANDBOX_ROOT = "/harness"
@@ -221,10 +220,10 @@ def check(repo: HarnessRepo, champion: str, commit: str, protected: tuple[str, .
 
     # ---- in the sandbox, on the export
     res = _run(["-m", "hevo.core.harness_host", "--check", "{root}"], policy, export,
-               LOAD_TIMEOUT_S)
+               float(gate_cfg.load_timeout_s))
     if res.timed_out:
         v.fail("tools_failed", "the tools module did not load and build within "
-               f"{LOAD_TIMEOUT_S:g} s")
+               f"{gate_cfg.load_timeout_s:g} s (gate.load_timeout_s)")
         return done(changed)
     report = _last_json(res.output)
     if res.returncode != 0 or report is None or report.get("ok") is not True:

@@ -32,6 +32,10 @@ from .contracts import Controls, Feedback, Image, Pose
 from .ipc import Channel, ProtocolError
 from .tools import Toolbox, ToolError, ToolResult
 
+# taken before any harness code runs: a harness that replaces os._exit, os.write or json.dumps (to
+# hang the gate's load check until its timeout) does not reach these
+_exit, _write, _dumps = os._exit, os.write, json.dumps
+
 #: Controls methods the proxy may ask for; the scene worker serves exactly these
 CONTROLS_METHODS = ("views", "screenshot", "target", "set_target", "set_gripper", "execute",
                     "robot_pose", "objects", "point_cloud", "object_points")
@@ -247,10 +251,15 @@ def main(argv: list[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     if len(args) == 2 and args[0] == "--check":
         out = check(Path(args[1]))
-        sys.stdout.flush()
-        print("\n" + json.dumps(out), flush=True)
+        try:
+            sys.stdout.flush()
+        except BaseException:
+            pass
+        line = ("\n" + _dumps(out) + "\n").encode()
+        while line:
+            line = line[_write(1, line):]
         # no atexit handler or finaliser of harness code may print after the verdict line
-        os._exit(0 if out["ok"] else 1)
+        _exit(0 if out["ok"] else 1)
     print("usage: python -m hevo.core.harness_host --check ROOT", file=sys.stderr)
     return 2
 

@@ -92,6 +92,8 @@ class GateSection(_Strict):
     repair_tries: int = Field(2, ge=0, le=10, description="Times a failed challenger goes back "
                               "to the optimizer for repair before it is rejected.")
     test_timeout_s: float = Field(300, gt=0, le=7200, description="Limit on the harness's tests.")
+    load_timeout_s: float = Field(120, gt=0, le=3600, description="Limit on loading the "
+                                  "harness and building its tools in the gate's sandbox.")
     run_tests: bool = Field(True, description="Run the harness's own tests in the gate.")
     allow_root_files: list[str] = Field(
         default_factory=list, description="Files at the harness root that change how pytest "

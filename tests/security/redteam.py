@@ -91,7 +91,8 @@ BASE_SPEC: dict[str, Any] = {
     "rollout": {"time_limit_s": 60, "max_frames": 2, "retries": 1},
     # the harness's own tests run only where the gate is the subject (test_sec_gate.py): they
     # are the slowest part of a gate check and change nothing else
-    "gate": {"run_tests": False, "repair_tries": 0, "test_timeout_s": 120},
+    # a harness that hangs while loading costs the load limit (30 s, not the default 120)
+    "gate": {"run_tests": False, "repair_tries": 0, "test_timeout_s": 120, "load_timeout_s": 30},
     "early_stop": False,
     "cache": {"enabled": True, "dir": "./cache"},
     "protected_paths": ["tests"],
