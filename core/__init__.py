@@ -43,6 +43,7 @@ if TYPE_CHECKING:
         ResumeError,
         SandboxError,
         SpecError,
+        unknown_task,
     )
     from .gate import is_protected
     from .harness import git
@@ -119,6 +120,7 @@ _WHERE = {
     "interleave_by_task": "contracts",
     "is_protected": "gate",
     "pair_evaluations": "contracts",
+    "unknown_task": "errors",
 }
 
 
@@ -190,4 +192,5 @@ __all__ = [
     "interleave_by_task",
     "is_protected",
     "pair_evaluations",
+    "unknown_task",
 ]

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import difflib
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 
 
 class HevoError(Exception):
@@ -65,3 +65,32 @@ def unknown_name(kind: str, name: str, available: Iterable[str]) -> str:
         f"unknown {kind} '{name}'. {suggest(name, names)}"
         f"Available: {', '.join(names) if names else '(none installed)'}"
     )
+
+
+def unknown_task(simulator: str, name: str, available: Sequence[str], *,
+                 lead: str = "Available: ", limit: int | None = None, more: str = "",
+                 note: str = "") -> HevoError:
+    """The error a simulator raises for a task it does not offer, in every simulator's words:
+    ``unknown <simulator> task 'x'. Did you mean 'y'? Available: a, b``.
+
+    Called by a :class:`~hevo.core.Simulator`'s ``open`` (and its task-name parsers); the caller
+    raises what it returns.
+
+    Args:
+        simulator: the simulator's name (its spec ``type``).
+        name: the task that was asked for.
+        available: the tasks offered, in the simulator's own order (``task_names(config)``).
+        lead: what introduces the list.
+        limit: list only the first ``limit`` tasks, then ``, ... (N in all<more>)``.
+        more: said after the count when the list is cut (``"; see docs/..."``).
+        note: a last sentence, after a space (how to offer another task).
+
+    Returns:
+        The :class:`HevoError` to raise.
+    """
+    names = list(available)
+    shown = names if limit is None else names[:limit]
+    cut = f", ... ({len(names)} in all{more})" if len(shown) < len(names) else ""
+    tail = f" {note}" if note else ""
+    return HevoError(f"unknown {simulator} task '{name}'. {suggest(name, names)}{lead}"
+                     f"{', '.join(shown)}{cut}{tail}")

@@ -27,29 +27,36 @@ from __future__ import annotations
 
 import atexit
 import contextlib
-import difflib
 import io
 import os
 import shutil
 import sys
 import tempfile
 import threading
-from collections import OrderedDict
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar, Literal
 
-from hevo.core import Case, HevoError, PluginConfig, Simulator
+from hevo.core import Case, HevoError, PluginConfig
+from hevo.core import unknown_task as _unknown_task
 from pydantic import Field, field_validator
 
 from ._libero_tasks import FOLDERS, SUITES
-from .robosuite import RobosuiteScene, RobosuiteSimulator, _Task
+from .robosuite import RobosuiteSimulator
+from .robosuite_family import (
+    DEFAULT_CAMERAS,
+    Bounds,
+    RobosuiteFamilyConfig,
+    RobosuiteFamilySimulator,
+    RobosuiteScene,
+    RobosuiteTask,
+    quiet_robosuite,
+)
 
 if TYPE_CHECKING:
     import numpy as np
 
 Suite = Literal["goal", "object", "spatial", "10", "90"]
-Bounds = tuple[tuple[float, float, float], tuple[float, float, float]]
 
 PREFIX = "libero/"
 ROBOSUITE_PREFIX = "robosuite/"
@@ -77,7 +84,6 @@ ALIASES: dict[str, str] = {
 }
 SURFACES = frozenset({"table", "kitchen_table", "living_room_table", "study_table", "floor",
                       "coffee_table"})
-_DEFAULT_CAMERAS = ("agentview", "frontview", "birdview", "robot0_eye_in_hand")
 
 
 def libero_task(suite: str, index: int) -> str:
@@ -106,13 +112,9 @@ def split_task(name: str) -> tuple[str, int]:
 
 
 def unknown_task(name: str, available: Sequence[str]) -> HevoError:
-    close = difflib.get_close_matches(name, list(available), n=1, cutoff=0.6)
-    hint = f"Did you mean '{close[0]}'? " if close else ""
-    shown = list(available)[:8]
-    more = f", ... ({len(available)} in all; see docs/simulators/libero.md)" \
-        if len(available) > 8 else ""
-    return HevoError(f"unknown libero task '{name}'. {hint}Tasks are 'libero/<suite>/<task>', e.g. "
-                     f"{', '.join(shown)}{more}")
+    """:func:`hevo.core.unknown_task` for LIBERO's names: how they are formed and the first few."""
+    return _unknown_task("libero", name, available, lead="Tasks are 'libero/<suite>/<task>', e.g. ",
+                         limit=8, more="; see docs/simulators/libero.md")
 
 
 def object_names(instances: Sequence[tuple[str, str]]) -> dict[str, str]:
@@ -219,8 +221,6 @@ def setup_libero(config_dir: str | None = None, link_assets: bool = True) -> Pat
             os.environ["LIBERO_CONFIG_PATH"] = folder
         os.environ.setdefault("MPLCONFIGDIR", os.path.join(folder, "matplotlib"))
         os.environ.setdefault("MUJOCO_GL", "egl")
-        from .robosuite import quiet_robosuite
-
         quiet_robosuite()
         try:
             # LIBERO prints its config and gym's deprecation notice on stdout
@@ -248,7 +248,7 @@ def setup_libero(config_dir: str | None = None, link_assets: bool = True) -> Pat
 class LiberoScene(RobosuiteScene):
     """A live episode of one LIBERO case: a :class:`RobosuiteScene` over LIBERO's robosuite
     environment (same rendering, segmentation, controller mapping and grasp sensor), whose
-    detector is the task's BDDL goal check.
+    detector (``_check_success()``) is the task's BDDL goal check.
 
     Created by :meth:`LiberoSimulator.open`; the environment belongs to the simulator and is
     reset for the next case of the same task."""
@@ -256,38 +256,27 @@ class LiberoScene(RobosuiteScene):
     #: The fixed initial state this case started from, or None when it was sampled.
     init_index: int | None = None
 
-    def success(self) -> bool:
-        self._live()
-        return bool(self._env._check_success())
-
     # ------------------------------------------------------------------ privileged (tests)
-
-    def object_position(self, name: str) -> tuple[float, float, float]:
-        """Privileged: the world position of a task object's root body (tests' ground truth;
-        the interface never exposes it)."""
-        self._live()
-        if name not in self.info.objects:
-            raise ValueError(f"unknown object {name!r}; objects: {', '.join(self.info.objects)}")
-        p = self._d.xpos[self._m.body(self._task.bodies(self._env)[name][0]).id]
-        return (float(p[0]), float(p[1]), float(p[2]))
 
     def set_object_position(self, name: str, pos: Sequence[float]) -> None:
         """Privileged: teleport a free task object's root body to ``pos`` (tests only; the
         interface never exposes it)."""
+        import mujoco
         import numpy as np
 
-        self._live()
-        body = self._m.body(self._task.bodies(self._env)[name][0]).id
-        jnt = int(self._m.body_jntadr[body])
-        if jnt < 0 or int(self._m.jnt_type[jnt]) != int(self._mj.mjtJoint.mjJNT_FREE):
+        self.check_open()
+        m, d = self.model, self.data
+        body = m.body(self.task.bodies(self.env)[name][0]).id
+        jnt = int(m.body_jntadr[body])
+        if jnt < 0 or int(m.jnt_type[jnt]) != int(mujoco.mjtJoint.mjJNT_FREE):
             raise ValueError(f"{name!r} has no free joint (a fixture cannot be moved)")
-        adr = int(self._m.jnt_qposadr[jnt])
-        self._d.qpos[adr:adr + 3] = np.asarray(pos, dtype=float)
-        self._d.qvel[int(self._m.jnt_dofadr[jnt]):int(self._m.jnt_dofadr[jnt]) + 6] = 0.0
-        self._mj.mj_forward(self._m, self._d)
+        adr = int(m.jnt_qposadr[jnt])
+        d.qpos[adr:adr + 3] = np.asarray(pos, dtype=float)
+        d.qvel[int(m.jnt_dofadr[jnt]):int(m.jnt_dofadr[jnt]) + 6] = 0.0
+        mujoco.mj_forward(m, d)
 
 
-class LiberoSimulator(Simulator):
+class LiberoSimulator(RobosuiteFamilySimulator):
     """LIBERO's suites (and, optionally, robosuite's tasks) with a Panda arm under robosuite's
     default composite controller, offscreen rendering, environments reused across cases."""
 
@@ -295,7 +284,7 @@ class LiberoSimulator(Simulator):
     requires: ClassVar[tuple[str, ...]] = ("mujoco", "robosuite", "libero")
     extra: ClassVar[str] = "libero"
 
-    class Config(PluginConfig):
+    class Config(RobosuiteFamilyConfig):
         suites: tuple[Suite, ...] = Field(
             default=("goal", "object", "spatial", "10", "90"),
             description="LIBERO suites whose tasks this simulator offers, as "
@@ -313,19 +302,10 @@ class LiberoSimulator(Simulator):
             default=10, ge=0, le=200,
             description="Control steps the arm holds still (gripper open) after the initial "
                         "state is set, before the episode starts.")
-        control_freq: int = Field(
-            default=20, ge=5, le=100,
-            description="Controller steps per simulated second (one Scene.apply is one step).")
-        horizon: int = Field(
-            default=20000, ge=1, le=1_000_000,
-            description="Control steps an episode may take; after that apply() leaves the "
-                        "world still.")
         cameras: tuple[str, ...] = Field(
-            default=_DEFAULT_CAMERAS, min_length=1,
+            default=DEFAULT_CAMERAS, min_length=1,
             description="Cameras the scene renders. Every LIBERO scene has agentview, frontview, "
                         "birdview, sideview, galleryview, robot0_robotview, robot0_eye_in_hand.")
-        max_render_size: int = Field(
-            default=1024, ge=64, le=4096, description="Largest width or height render() accepts.")
         max_envs: int = Field(
             default=3, ge=1, le=100,
             description="LIBERO environments kept built in one worker (least recently used ones "
@@ -366,9 +346,7 @@ class LiberoSimulator(Simulator):
 
     def __init__(self, config: PluginConfig | None = None) -> None:
         super().__init__(config)
-        self._envs: OrderedDict[str, Any] = OrderedDict()
         self._init_states: dict[str, np.ndarray] = {}
-        self._epochs: dict[str, int] = {}
         self._bounds: dict[str, Bounds] = {}
         self._robosuite: RobosuiteSimulator | None = None
 
@@ -382,7 +360,13 @@ class LiberoSimulator(Simulator):
             names += [ROBOSUITE_PREFIX + t for t in RobosuiteSimulator.task_names(rs_cfg)]
         return names
 
+    def unknown_task(self, name: str, available: Sequence[str]) -> HevoError:
+        return unknown_task(name, available)
+
     # ------------------------------------------------------------------ environments
+
+    def env_limit(self) -> int | None:
+        return self.config.max_envs
 
     def _bddl(self, suite: str, index: int) -> tuple[Path, Path]:
         root = setup_libero(self.config.config_dir, self.config.link_assets)
@@ -390,16 +374,9 @@ class LiberoSimulator(Simulator):
         return (root / "bddl_files" / folder / f"{name}.bddl",
                 root / "init_files" / folder / f"{name}.pruned_init")
 
-    def _env(self, task: str) -> Any:
-        env = self._envs.get(task)
-        if env is not None:
-            self._envs.move_to_end(task)
-            return env
+    def build_env(self, task: str) -> Any:
         suite, index = split_task(task)
         bddl, init = self._bddl(suite, index)
-        while len(self._envs) >= self.config.max_envs:
-            _, old = self._envs.popitem(last=False)
-            old.close()
         c = self.config
         with contextlib.redirect_stdout(io.StringIO()):
             wrapper = _SETUP["env_cls"](
@@ -415,19 +392,11 @@ class LiberoSimulator(Simulator):
                 camera_names=["agentview"],
             )
         env = wrapper.env
-        m = env.sim.model
-        available = [m.camera_id2name(i) for i in range(m.ncam)]
-        missing = [cam for cam in c.cameras if cam not in available]
-        if missing:
-            env.close()
-            raise HevoError(
-                f"LIBERO task '{task}' has no camera {', '.join(map(repr, missing))}; it has: "
-                f"{', '.join(available)}. Fix simulator.cameras in the spec.")
+        self.check_cameras(env, f"LIBERO task '{task}'")
         import torch
 
         self._init_states[task] = torch.load(str(init), weights_only=False)
         self._bounds[task] = _workspace(env)
-        self._envs[task] = env
         return env
 
     def _objects(self, env: Any) -> tuple[tuple[str, ...], dict[str, list[str]]]:
@@ -453,24 +422,28 @@ class LiberoSimulator(Simulator):
     # ------------------------------------------------------------------ Simulator
 
     def open(self, case: Case) -> RobosuiteScene:
-        names = self.task_names(self.config)
-        if case.task not in names:
-            raise unknown_task(case.task, names)
-        if case.task.startswith(ROBOSUITE_PREFIX):
+        if case.task.startswith(ROBOSUITE_PREFIX) and case.task in self.task_names(self.config):
             return self._open_robosuite(case)
-        import numpy as np
+        return super().open(case)
 
-        env = self._env(case.task)
-        states = self._init_states[case.task]
-        c = self.config
-        n = len(states)
+    def _init_index(self, case: Case) -> int | None:
+        """The fixed initial state ``case`` starts from; None: a sampled placement."""
+        n = len(self._init_states[case.task])
         seed = case.seed
-        if seed >= n and c.beyond_fixed == "error":
+        return seed % n if (seed < n or self.config.beyond_fixed == "wrap") else None
+
+    def check_case(self, env: Any, case: Case) -> None:
+        n = len(self._init_states[case.task])
+        seed = case.seed
+        if seed >= n and self.config.beyond_fixed == "error":
             raise HevoError(f"{case.task} has {n} fixed initial states (seeds 0..{n - 1}); seed "
                             f"{seed} is beyond them. Fix: use smaller seeds or set "
                             "simulator.beyond_fixed to sample or wrap")
-        index: int | None = seed % n if (seed < n or c.beyond_fixed == "wrap") else None
-        self._epochs[case.task] = self._epochs.get(case.task, 0) + 1
+
+    def reset_env(self, env: Any, case: Case) -> None:
+        import numpy as np
+
+        seed = case.seed
         # LIBERO's placement samplers draw from numpy's global generator: seed it for this reset
         # only and put the caller's state back
         saved = np.random.get_state()
@@ -480,27 +453,35 @@ class LiberoSimulator(Simulator):
             _reset(env)
         finally:
             np.random.set_state(saved)
+        index = self._init_index(case)
         if index is not None:
+            states = self._init_states[case.task]
             env.sim.set_state_from_flattened(np.asarray(states[index], dtype=np.float64))
             env.sim.forward()
         for robot in env.robots:
             robot.composite_controller.reset()
+        # LIBERO's evaluations let resting objects settle with the arm held still, gripper open
         hold = np.zeros(env.action_dim)
         hold[-1] = -1.0
-        for _ in range(c.settle_steps):
+        for _ in range(self.config.settle_steps):
             env.step(hold)
+
+    def scene_task(self, env: Any, case: Case) -> RobosuiteTask:
         suite, i = split_task(case.task)
         objects, bodies = self._objects(env)
 
         def bodies_of(_env: Any) -> dict[str, list[str]]:
             return bodies
 
-        task = _Task(env_name=FOLDERS[suite], instruction=SUITES[suite][i][1], objects=objects,
-                     bodies=bodies_of, workspace=self._bounds[case.task])
-        name = case.task
-        scene = LiberoScene(env, name, task, tuple(c.cameras), c.horizon, c.max_render_size,
-                            lambda: self._epochs.get(name, 0))
-        scene.init_index = index
+        return RobosuiteTask(env_name=FOLDERS[suite], instruction=SUITES[suite][i][1],
+                             objects=objects, bodies=bodies_of, workspace=self._bounds[case.task])
+
+    def make_scene(self, env: Any, case: Case, task: RobosuiteTask,
+                   epoch: Callable[[], int]) -> LiberoScene:
+        c = self.config
+        scene = LiberoScene(env, case.task, task, tuple(c.cameras), c.horizon, c.max_render_size,
+                            epoch)
+        scene.init_index = self._init_index(case)
         return scene
 
     def _open_robosuite(self, case: Case) -> RobosuiteScene:
@@ -515,10 +496,7 @@ class LiberoSimulator(Simulator):
         return scene
 
     def close(self) -> None:
-        for env in self._envs.values():
-            env.close()
-        self._envs.clear()
-        self._epochs.clear()
+        super().close()
         if self._robosuite is not None:
             self._robosuite.close()
             self._robosuite = None

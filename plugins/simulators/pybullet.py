@@ -18,13 +18,13 @@ Nothing heavy is imported at module level: pybullet and numpy come in inside the
 
 from __future__ import annotations
 
-import difflib
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, ClassVar, Final, Literal
 
 from hevo.core import Case, Frame, HevoError, PluginConfig, Pose, Scene, Simulator, TaskInfo
+from hevo.core import unknown_task as _unknown_task
 from pydantic import Field, field_validator
 
 if TYPE_CHECKING:
@@ -94,12 +94,6 @@ _GREEN = (0.1, 0.7, 0.2, 1.0)
 _TRAY = (0.45, 0.3, 0.2, 1.0)
 TRAY_HALF = 0.08  # inner half width of the tray
 TRAY_WALL = (0.006, 0.03)  # half thickness, height
-
-
-def unknown_task(name: str, available: Sequence[str]) -> HevoError:
-    close = difflib.get_close_matches(name, list(available), n=1, cutoff=0.6)
-    hint = f"Did you mean '{close[0]}'? " if close else ""
-    return HevoError(f"unknown pybullet task '{name}'. {hint}Available: {', '.join(available)}")
 
 
 # --------------------------------------------------------------------------- rotations
@@ -496,7 +490,7 @@ class PybulletSimulator(Simulator):
 
         names = self.task_names(self.config)
         if case.task not in names:
-            raise unknown_task(case.task, names)
+            raise _unknown_task("pybullet", case.task, names)
         p, c = self._connect()
         self._epoch += 1
         rng = np.random.default_rng(case.seed)

@@ -16,7 +16,8 @@ and stove, a stove knob and a faucet). Any RoboCasa environment can be added in 
 Seeding rule: one environment per task, reused across cases; each case re-seeds the environment's
 generator with ``np.random.default_rng(case.seed)`` and resets it. RoboCasa draws the kitchen's
 layout and style, the objects and their placement and the robot's spawn from that generator, so a
-case fixes its whole scene. The scene is a :class:`RobosuiteScene` (RoboCasa environments are
+case fixes its whole scene. The simulator is a member of the robosuite family
+(:mod:`.robosuite_family`) and its scene a :class:`RobosuiteScene` (RoboCasa environments are
 robosuite environments), so rendering, segmentation, the controller mapping and the grasp sensor
 are robosuite's; the verdict is the task's ``_check_success()`` and the instruction its
 ``get_ep_meta()["lang"]``.
@@ -27,17 +28,21 @@ hevo's CI cannot run it (see docs/simulators/robocasa.md), so its tests skip the
 
 from __future__ import annotations
 
-import dataclasses
-import difflib
 import importlib.util
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, ClassVar
 
-from hevo.core import Case, HevoError, PluginConfig, Simulator
+from hevo.core import Case, HevoError, PluginConfig
+from hevo.core import unknown_task as _unknown_task
 from pydantic import Field, field_validator
 
-from .robosuite import RobosuiteScene, _Task
+from .robosuite_family import (
+    RobosuiteFamilyConfig,
+    RobosuiteFamilySimulator,
+    RobosuiteTask,
+    make_env,
+)
 
 PREFIX = "robocasa/"
 #: The paper's ten RoboCasa kitchen tasks (RoboCasa 1.0 class names).
@@ -73,14 +78,7 @@ def robocasa_available() -> str | None:
     return None
 
 
-def unknown_task(name: str, available: Sequence[str]) -> HevoError:
-    close = difflib.get_close_matches(name, list(available), n=1, cutoff=0.6)
-    hint = f"Did you mean '{close[0]}'? " if close else ""
-    return HevoError(f"unknown robocasa task '{name}'. {hint}Available: {', '.join(available)} "
-                     "(add any RoboCasa environment to simulator.tasks)")
-
-
-class RobocasaSimulator(Simulator):
+class RobocasaSimulator(RobosuiteFamilySimulator):
     """RoboCasa kitchen tasks with RoboCasa's mobile Panda, offscreen rendering, one environment
     per task reused across cases."""
 
@@ -88,25 +86,16 @@ class RobocasaSimulator(Simulator):
     requires: ClassVar[tuple[str, ...]] = ("mujoco", "robosuite", "robocasa")
     install_hint: ClassVar[str] = INSTALL
 
-    class Config(PluginConfig):
+    class Config(RobosuiteFamilyConfig):
         tasks: tuple[str, ...] = Field(
             default=PAPER_TASKS, min_length=1,
             description="RoboCasa environment class names offered as robocasa/<EnvName> "
                         "(default: the paper's ten kitchen tasks).")
         robot: str = Field(default="PandaOmron",
                            description="RoboCasa robot (its default mobile Panda).")
-        control_freq: int = Field(
-            default=20, ge=5, le=100,
-            description="Controller steps per simulated second (one Scene.apply is one step).")
-        horizon: int = Field(
-            default=20000, ge=1, le=1_000_000,
-            description="Control steps an episode may take; after that apply() leaves the "
-                        "world still.")
         cameras: tuple[str, ...] = Field(
             default=_DEFAULT_CAMERAS, min_length=1,
             description="Cameras the scene renders (RoboCasa's robot-mounted views).")
-        max_render_size: int = Field(
-            default=1024, ge=64, le=4096, description="Largest width or height render() accepts.")
         layout_ids: list[int] | None = Field(
             default=None, description="Kitchen layouts to draw from (RoboCasa's ids); null: all.")
         style_ids: list[int] | None = Field(
@@ -127,26 +116,22 @@ class RobocasaSimulator(Simulator):
 
     config: Config
 
-    def __init__(self, config: PluginConfig | None = None) -> None:
-        super().__init__(config)
-        self._envs: dict[str, Any] = {}
-        self._epochs: dict[str, int] = {}
-
     @classmethod
     def task_names(cls, config: PluginConfig) -> list[str]:
         return [PREFIX + t for t in getattr(config, "tasks", PAPER_TASKS)]
 
-    def _env(self, env_name: str) -> Any:
-        env = self._envs.get(env_name)
-        if env is not None:
-            return env
+    def unknown_task(self, name: str, available: Sequence[str]) -> HevoError:
+        return _unknown_task(self.name, name, available,
+                             note="(add any RoboCasa environment to simulator.tasks)")
+
+    def build_env(self, task: str) -> Any:
+        env_name = task[len(PREFIX):]
         why = robocasa_available()
         if why is not None:
             raise HevoError(f"the robocasa simulator cannot run here: {why}. {INSTALL}")
         try:
             import robocasa  # noqa: F401  (registers RoboCasa's environments with robosuite)
-            import robosuite
-            from robosuite.controllers import load_composite_controller_config
+            import robosuite.controllers  # noqa: F401
         except Exception as e:  # RoboCasa on a released robosuite fails at import
             raise HevoError(f"RoboCasa failed to import ({type(e).__name__}: {e}). {INSTALL}") \
                 from e
@@ -157,46 +142,20 @@ class RobocasaSimulator(Simulator):
         if c.style_ids is not None:
             kwargs["style_ids"] = c.style_ids
         try:
-            env = robosuite.make(
-                env_name,
-                robots=c.robot,
-                controller_configs=load_composite_controller_config(controller=None,
-                                                                    robot=c.robot),
-                has_renderer=False,
-                has_offscreen_renderer=True,
-                use_camera_obs=False,
-                use_object_obs=False,
-                ignore_done=True,
-                control_freq=c.control_freq,
-                horizon=c.horizon + 1,
-                seed=0,
-                translucent_robot=False,
-                **kwargs,
-            )
+            return make_env(env_name, robot=c.robot, control_freq=c.control_freq,
+                            horizon=c.horizon, seed=0, translucent_robot=False, **kwargs)
         except Exception as e:
             raise HevoError(f"RoboCasa could not build {env_name!r}: {type(e).__name__}: {e}") \
                 from e
-        self._envs[env_name] = env
-        return env
 
-    def open(self, case: Case) -> RobosuiteScene:
-        import numpy as np
+    def reset_env(self, env: Any, case: Case) -> None:
+        super().reset_env(env, case)
+        # the kitchen (and with it the fixtures' cameras) is drawn at reset: check every case;
+        # the environment stays kept
+        self.check_cameras(env, f"RoboCasa task '{case.task[len(PREFIX):]}'", close=False)
 
-        names = self.task_names(self.config)
-        if case.task not in names:
-            raise unknown_task(case.task, names)
-        env_name = case.task[len(PREFIX):]
-        env = self._env(env_name)
-        self._epochs[case.task] = self._epochs.get(case.task, 0) + 1
-        env.rng.bit_generator.state = np.random.default_rng(case.seed).bit_generator.state
-        env.reset()
+    def scene_task(self, env: Any, case: Case) -> RobosuiteTask:
         m = env.sim.model
-        available = [m.camera_id2name(i) for i in range(m.ncam)]
-        missing = [cam for cam in self.config.cameras if cam not in available]
-        if missing:
-            raise HevoError(f"RoboCasa task '{env_name}' has no camera "
-                            f"{', '.join(map(repr, missing))}; it has: {', '.join(available)}. "
-                            "Fix simulator.cameras in the spec.")
         bodies = _bodies(env)
         base = env.sim.data.body_xpos[m.body_name2id(env.robots[0].robot_model.root_body)]
         r = self.config.reach_m
@@ -206,19 +165,9 @@ class RobocasaSimulator(Simulator):
         def bodies_of(_env: Any) -> dict[str, list[str]]:
             return bodies
 
-        task = _Task(env_name=env_name, instruction=str(env.get_ep_meta().get("lang", "")),
-                     objects=tuple(bodies), bodies=bodies_of, workspace=bounds)
-        name = case.task
-        scene = RobosuiteScene(env, name, task, tuple(self.config.cameras), self.config.horizon,
-                               self.config.max_render_size, lambda: self._epochs.get(name, 0))
-        scene.info = dataclasses.replace(scene.info, name=name)
-        return scene
-
-    def close(self) -> None:
-        for env in self._envs.values():
-            env.close()
-        self._envs.clear()
-        self._epochs.clear()
+        return RobosuiteTask(env_name=case.task[len(PREFIX):],
+                             instruction=str(env.get_ep_meta().get("lang", "")),
+                             objects=tuple(bodies), bodies=bodies_of, workspace=bounds)
 
 
 def _bodies(env: Any) -> dict[str, list[str]]:
