@@ -27,11 +27,10 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, ClassVar, Literal
 
-from hevo.core import Case, Frame, HevoError, PluginConfig, Pose, Scene, Simulator, TaskInfo
+from hevo.core import Case, Frame, HevoError, PluginConfig, Pose, Scene, Simulator, TaskInfo, unknown_task
 from pydantic import Field, field_validator
 
 from .robosuite import TASKS as _RS_TASKS
-from .robosuite import unknown_task
 
 if TYPE_CHECKING:
     import numpy as np
@@ -421,7 +420,7 @@ class MjwarpSimulator(Simulator):
 
         names = self.task_names(self.config)
         if case.task not in names:
-            raise unknown_task(case.task, names)
+            raise unknown_task("mjwarp", case.task, names)
         t = self._task(case.task)
         slot = t.batch.acquire()
         try:

@@ -18,11 +18,9 @@ cube size, drawn when the model is built) is fixed by :data:`MODEL_SEED` for eve
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from typing import Any, ClassVar, Literal
 
-from hevo.core import Case, HevoError, PluginConfig
-from hevo.core import unknown_task as _unknown_task
+from hevo.core import Case, PluginConfig
 from pydantic import Field, field_validator
 
 from .robosuite_family import (
@@ -99,12 +97,6 @@ TASKS: dict[str, RobosuiteTask] = {
 TaskName = Literal["lift", "stack", "square", "can", "door"]
 
 
-def unknown_task(name: str, available: Sequence[str]) -> HevoError:
-    """:func:`hevo.core.unknown_task` for robosuite's task names (kept for the mjwarp simulator,
-    which offers them)."""
-    return _unknown_task("robosuite", name, available)
-
-
 class RobosuiteSimulator(RobosuiteFamilySimulator):
     """robosuite tasks with a Panda arm, offscreen rendering, one environment per task reused
     across cases."""
@@ -176,4 +168,4 @@ class RobosuiteSimulator(RobosuiteFamilySimulator):
 
 
 __all__ = ["MODEL_SEED", "TASKS", "Bounds", "RobosuiteScene", "RobosuiteSimulator", "TaskName",
-           "quiet_robosuite", "unknown_task"]
+           "quiet_robosuite"]
