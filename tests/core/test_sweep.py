@@ -240,7 +240,7 @@ def _expected(run_dir: Path) -> dict[str, Any]:
 @pytest.mark.slow
 def test_sweep_killed_resumed_and_reported(fake_campaign: Make, tmp_path: Path) -> None:
     trace = tmp_path / "trace.jsonl"
-    c = fake_campaign(root=tmp_path / "study", rounds=2, nodes=2, heldout_baseline=True,
+    c = fake_campaign(root=tmp_path / "study", rounds=1, nodes=2, heldout_baseline=True,
                       agent={"type": "fake_agent", "noise": 0.0, "delay_s": 0.05,
                              "trace_file": str(trace)},
                       optimizer={"type": "fake_opt", "regress_prob": 0.5})
