@@ -182,11 +182,19 @@ class Registry:
         :class:`PluginError` naming the module, the error and the install command when one
         fails (a missing extra is a spec that cannot run, not a rollout that failed)."""
         import importlib
+        import logging
+        import warnings
 
         cls = self.get(kind, name)
         for module in cls.requires:
+            # what a library logs or warns while it is imported (robosuite lists the optional
+            # packages it lacks) is not the user's business here; a failure raises
+            was = logging.root.manager.disable
+            logging.disable(logging.WARNING)
             try:
-                importlib.import_module(module)
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    importlib.import_module(module)
             except Exception as e:  # an ImportError, or a module that breaks on import
                 why = ("is not installed" if isinstance(e, ModuleNotFoundError)
                        and e.name is not None and module.startswith(e.name)
@@ -196,6 +204,8 @@ class Registry:
                                                 f"{module!r}")
                 raise PluginError(f"{KIND_LABEL.get(kind, kind)} {name!r} needs the Python "
                                   f"module {module!r}, which {why}. Fix: {fix}") from e
+            finally:
+                logging.disable(was)
 
     def check_spec_requirements(self, sections: dict[str, dict[str, Any]]) -> None:
         """:meth:`check_requirements` for each ``{kind: {"type": name, ...}}`` section."""

@@ -181,8 +181,10 @@ def test_validate_and_run_name_the_missing_extra(hevo_cli: Cli, tmp_path: Path) 
                    "--set", f"harness.repo={tmp_path / 'harness'}", env=env)
     assert res.returncode == 2 and "pip install 'hevo[robosuite]'" in res.stderr, res.stderr
     assert not (out / "rollouts").exists()
-    # the same spec with the module importable validates
-    assert hevo_cli("validate", spec).returncode == 0
+    # the same spec with the module importable validates, without the import's own chatter
+    ok = hevo_cli("validate", spec)
+    assert ok.returncode == 0 and "ok:" in ok.stdout, ok.stderr
+    assert "robosuite WARNING" not in ok.stdout + ok.stderr
 
 
 def test_validate_names_the_openai_extra(hevo_cli: Cli, tmp_path: Path,
