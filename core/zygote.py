@@ -30,6 +30,7 @@ import select
 import signal
 import socket
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -60,19 +61,26 @@ def _mount(libc: Any, src: str, dst: str, fstype: str | None, flags: int,
                       ctypes.c_ulong(flags), data.encode() if data else None), f"mount {dst}")
 
 
-def _tmpfs_sizes() -> dict[str, str]:
-    """``size=`` of each tmpfs mount, so that a fresh copy is no larger than what it covers (a
-    tmpfs without one may take half the host's memory)."""
-    sizes: dict[str, str] = {}
+@dataclass(frozen=True)
+class _Mount:
+    point: str
+    rw: bool
+    fstype: str
+    size: str | None  # a tmpfs's ``size=`` option: a fresh copy is no larger than what it covers
+
+
+def _mounts() -> list[_Mount]:
+    """This namespace's mounts, from ``/proc/self/mountinfo`` (read once per child)."""
+    out: list[_Mount] = []
     with open("/proc/self/mountinfo") as f:
         for line in f:
             left, _, right = line.partition(" - ")
-            sup = right.split()
-            if sup[:1] == ["tmpfs"] and len(sup) >= 3:
-                size = [o for o in sup[2].split(",") if o.startswith("size=")]
-                if size:
-                    sizes[left.split()[4]] = size[0]
-    return sizes
+            parts, sup = left.split(), right.split()
+            size = [o for o in (sup[2].split(",") if len(sup) >= 3 else ()) if o.startswith("size=")]
+            out.append(_Mount(point=parts[4].replace("\\040", " "),
+                              rw="rw" in parts[5].split(","), fstype=sup[0] if sup else "",
+                              size=size[0] if size else None))
+    return out
 
 
 def _drop_privileges(libc: Any, become_sandbox_user: bool) -> None:
@@ -100,19 +108,14 @@ def _drop_privileges(libc: Any, become_sandbox_user: bool) -> None:
     _check(libc.prctl(_PR_SET_NO_NEW_PRIVS, 1, 0, 0, 0), "no_new_privs")
 
 
-def _private_tmp(libc: Any) -> None:
+def _private_tmp(libc: Any, mounts: list[_Mount]) -> None:
     """A fresh ``/tmp`` for this child, with the sandbox's binds under ``/tmp`` (a test's trace
     file, a Ray runtime's module copy) bound again at their places, read-only where they were."""
-    binds: list[tuple[str, bool]] = []
-    with open("/proc/self/mountinfo") as f:
-        for line in f:
-            parts = line.split()
-            point, opts = parts[4], parts[5].split(",")
-            if point.startswith("/tmp/"):
-                binds.append((point, "ro" in opts))
+    binds = [(m.point, not m.rw) for m in mounts if m.point.startswith("/tmp/")]
+    size = next((m.size for m in mounts if m.point == "/tmp" and m.fstype == "tmpfs"), None)
     old = os.open("/tmp", os.O_PATH | os.O_DIRECTORY)  # the old /tmp, reachable once covered
     try:
-        _mount(libc, "tmpfs", "/tmp", "tmpfs", _MS_NOSUID | _MS_NODEV, _tmpfs_sizes().get("/tmp"))
+        _mount(libc, "tmpfs", "/tmp", "tmpfs", _MS_NOSUID | _MS_NODEV, size)
         os.chmod("/tmp", 0o1777)
         for point, ro in sorted(binds, key=lambda b: b[0].count("/")):
             src = f"/proc/self/fd/{old}/{point[len('/tmp/'):]}"
@@ -130,26 +133,13 @@ def _private_tmp(libc: Any) -> None:
         os.close(old)
 
 
-def _scratch_mounts() -> list[tuple[str, int]]:
+def _scratch_mounts(mounts: list[_Mount]) -> list[_Mount]:
     """Writable in-memory file systems other than ``/``, ``/dev`` and ``/tmp`` (which
     :func:`_private_tmp` handles): ``/dev/shm`` under bwrap, any other a sandbox gains. Each is a
     place one rollout could leave a file for the next, so each child gets fresh ones."""
-    found: list[tuple[str, int]] = []
-    with open("/proc/self/mountinfo") as f:
-        for line in f:
-            left, _, right = line.partition(" - ")
-            parts, fstype = left.split(), right.split()[:1]
-            point, opts = parts[4].replace("\\040", " "), parts[5].split(",")
-            if fstype != ["tmpfs"] or "rw" not in opts:
-                continue
-            if point in ("/", "/dev", "/tmp") or point.startswith(("/tmp/", "/proc")):
-                continue
-            try:
-                mode = os.stat(point).st_mode & 0o7777
-            except OSError:
-                continue
-            found.append((point, mode))
-    return found
+    return [m for m in mounts if m.fstype == "tmpfs" and m.rw
+            and m.point not in ("/", "/dev", "/tmp")
+            and not m.point.startswith(("/tmp/", "/proc"))]
 
 
 def _enter_private_namespace(libc: Any, tree_src: str | None) -> None:
@@ -157,11 +147,15 @@ def _enter_private_namespace(libc: Any, tree_src: str | None) -> None:
     private."""
     _mount(libc, "none", "/", None, _MS_REC | _MS_PRIVATE)
     _mount(libc, "proc", "/proc", "proc", _MS_NOSUID | _MS_NODEV)
-    sizes = _tmpfs_sizes()
-    _private_tmp(libc)
-    for point, mode in _scratch_mounts():
-        _mount(libc, "tmpfs", point, "tmpfs", _MS_NOSUID | _MS_NODEV, sizes.get(point))
-        os.chmod(point, mode)
+    mounts = _mounts()
+    _private_tmp(libc, mounts)
+    for m in _scratch_mounts(mounts):
+        try:
+            mode = os.stat(m.point).st_mode & 0o7777
+        except OSError:
+            continue
+        _mount(libc, "tmpfs", m.point, "tmpfs", _MS_NOSUID | _MS_NODEV, m.size)
+        os.chmod(m.point, mode)
     if tree_src is not None:
         _mount(libc, tree_src, "/harness", None, _MS_BIND | _MS_REC)
         _mount(libc, "none", "/harness", None,
