@@ -82,6 +82,13 @@ def unpack_tree(data: bytes, digest: str) -> Path:
     one node agree on a single complete copy). The path depends on the digest only, which keeps
     the harness module cached across the rollouts of a worker."""
     base = Path(tempfile.gettempdir()) / f"hevo-ray-{os.getuid()}" / "harness"
+    base.mkdir(parents=True, exist_ok=True)
+    for d in (base.parent, base):  # in a shared /tmp: made by someone else, it is not ours
+        st = d.lstat()
+        if st.st_uid != os.getuid() or st.st_mode & 0o022 or not d.is_dir() or d.is_symlink():
+            raise PluginError(f"{d} is not this user's own folder (owner uid {st.st_uid}, mode "
+                              f"{st.st_mode & 0o7777:o}): another user may have planted harness "
+                              "trees in it; remove it or set TMPDIR for the Ray workers")
     dest = base / digest[:20]
     if dest.is_dir():
         try:
@@ -91,7 +98,6 @@ def unpack_tree(data: bytes, digest: str) -> Path:
         except OSError:
             pass
         return dest
-    base.mkdir(parents=True, exist_ok=True)
     _prune(base, max_age_s=7 * 86400)
     tmp = Path(tempfile.mkdtemp(dir=base, prefix=".unpack-"))
     with tarfile.open(fileobj=io.BytesIO(data)) as tar:

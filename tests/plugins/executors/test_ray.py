@@ -157,6 +157,27 @@ def test_pack_tree_is_content_addressed(tmp_path: Path) -> None:
     assert unpack_tree(a, hashlib.sha256(a).hexdigest()) == dest
 
 
+def test_a_harness_folder_another_user_made_is_refused(tmp_path: Path,
+                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    """In a shared /tmp another local user can make hevo's folder first and plant a tree under
+    the digest a worker will ask for: a folder that is not the worker's own is refused."""
+    import hashlib
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    data = pack_tree(_harness_src(tmp_path / "src"))
+    digest = hashlib.sha256(data).hexdigest()
+    planted = tmp_path / f"hevo-ray-{os.getuid()}" / "harness" / digest[:20]
+    planted.mkdir(parents=True)
+    (planted / "tools.py").write_text("# not the campaign's harness\n")
+    os.chown(planted.parent.parent, 4242, 4242)
+    with pytest.raises(PluginError, match="not this user's own folder"):
+        unpack_tree(data, digest)
+    os.chown(planted.parent.parent, os.getuid(), os.getgid())
+    planted.parent.chmod(0o777)  # ours, but anyone may write in it
+    with pytest.raises(PluginError, match="not this user's own folder"):
+        unpack_tree(data, digest)
+
+
 @pytest.mark.slow
 def test_campaign_on_a_local_ray_hevo_starts(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                              fake_campaign: Callable[..., Any]) -> None:
