@@ -5,6 +5,13 @@ and fsynced. On open, a torn last line (a crash mid-write) is cut off, so the jo
 a sequence of whole records. Every record passes through :func:`hevo.core.redact.redact_json`
 before it is written: no secret reaches the journal, whoever supplies the text (a gate reason, an
 optimizer's summary, a harness's error).
+
+Every record is one of the typed events of :mod:`hevo.core.events`: :meth:`Journal.append`
+checks the fields against the event's model before writing (an unknown event, or an unknown,
+missing or mistyped field, is a :class:`~hevo.core.events.JournalError` naming them) and writes
+the same JSON it always has. On open the records are read back as typed events and folded into
+:attr:`Journal.state` (:class:`~hevo.core.runstate.RunState`), which each append keeps current.
+A run directory whose ``spec.json`` says a newer schema version is refused.
 """
 
 from __future__ import annotations
@@ -18,7 +25,9 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from .events import check_schema, iter_records, parse_event, validate_new
 from .redact import redact_json
+from .runstate import RunState
 
 
 def atomic_write(path: Path, text: str) -> None:
@@ -43,13 +52,18 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
 
 
 class Journal:
-    """One JSON record per line: ``{"seq": n, "t": unix time, "event": name, ...}``."""
+    """One JSON record per line: ``{"seq": n, "t": unix time, "event": name, ...}``.
+
+    ``records`` are the records as written (dicts); ``state`` is the run they describe, typed."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
         path.parent.mkdir(parents=True, exist_ok=True)
+        check_schema(path.parent)  # a newer hevo's run directory is neither read nor appended to
         self._repair()
         self.records: list[dict[str, Any]] = list(self._read())
+        self.state = RunState.replay(
+            parse_event(r, f"{path}:{i + 1}: ") for i, r in enumerate(self.records))
         self._fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
 
     def _repair(self) -> None:
@@ -75,24 +89,24 @@ class Journal:
                 os.fsync(f.fileno())
 
     def _read(self) -> Iterator[dict[str, Any]]:
-        if not self.path.exists():
-            return
-        with open(self.path) as f:
-            for line in f:
-                if line.strip():
-                    yield json.loads(line)
+        for _, rec in iter_records(self.path):
+            yield rec
 
     def append(self, event: str, **fields: Any) -> dict[str, Any]:
         """Write one record and return it as written: secrets redacted, and values that are
-        not JSON types (paths) as strings, just as a reload reads them."""
+        not JSON types (paths) as strings, just as a reload reads them. The record is checked
+        against its event's model first (:func:`hevo.core.events.validate_new`): nothing that a
+        reader would refuse is written."""
         rec = {"seq": len(self.records), "t": round(time.time(), 3), "event": event,
                **redact_json(fields)}
         line = (json.dumps(rec, default=str, separators=(",", ":")) + "\n").encode()
+        typed = validate_new(json.loads(line))
         n = os.write(self._fd, line)
         if n != len(line):  # pragma: no cover - a full disk
             raise OSError(f"short write to {self.path}")
         os.fsync(self._fd)
         self.records.append(rec)
+        self.state.apply(typed)
         return rec
 
     def events(self, name: str) -> list[dict[str, Any]]:

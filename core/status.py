@@ -1,4 +1,5 @@
-"""``hevo status``: what a run directory says, from its journal alone.
+"""``hevo status``: what a run directory says, from its journal alone (its
+:class:`~hevo.core.runstate.RunState`).
 
 Every rate comes with its 95% Wilson interval over the cases that ran, and every round with
 the paired comparison of the two harnesses on the cases both ran (Newcombe's interval for the
@@ -8,54 +9,32 @@ are read too: their counts are complete evaluations, less the rollouts saved by 
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
 from .errors import HevoError
+from .events import EvaluationFinished, RolloutFinished
+from .models import EvaluationSummary, ExitReason
+from .runstate import RunState, label_of, load_run
 from .stats import format_rate, paired_from_outcomes, rate_summary
 
 
-def _read(run_dir: Path) -> tuple[list[dict[str, Any]], dict[str, Any]]:
-    jpath = run_dir / "journal.jsonl"
-    if not jpath.is_file():
+def _read(run_dir: Path) -> tuple[RunState, dict[str, Any]]:
+    if not (run_dir / "journal.jsonl").is_file():
         raise HevoError(f"{run_dir} is not a run directory (no journal.jsonl); fix: pass the "
                         "results_dir of a spec you have run")
-    records = []
-    for line in jpath.read_text().splitlines():
-        try:
-            records.append(json.loads(line))
-        except ValueError:
-            break  # a torn last line; the next run cuts it
-    spec = json.loads((run_dir / "spec.json").read_text()) if (run_dir / "spec.json").exists() \
-        else {}
-    return records, spec
+    return load_run(run_dir)
 
 
-def _outcomes(records: list[dict[str, Any]]) -> dict[str, dict[str, bool]]:
-    """label -> case -> success, for the rollouts that are outcomes (the last record of a case
-    wins: a rollout re-run after an infrastructure error replaces it)."""
-    out: dict[str, dict[str, bool]] = {}
-    for r in records:
-        if r.get("event") != "rollout" or not isinstance(r.get("label"), str):
-            continue
-        cases = out.setdefault(r["label"], {})
-        if r.get("exit_reason") == "infra_error":
-            cases.pop(r["case"], None)
-        else:
-            cases[r["case"]] = bool(r.get("success"))
-    return out
-
-
-def _result(summary: dict[str, Any] | None, commit: str | None, successes: int | None,
+def _result(summary: EvaluationSummary | None, commit: str | None, successes: int | None,
             n: int | None, saved: int = 0) -> dict[str, Any] | None:
     """One harness's side of a round: from the round's own summary when the journal has it,
     else from the counts of an older journal (complete evaluations less the saved rollouts)."""
     if commit is None:
         return None
-    if summary:
-        out = rate_summary(int(summary["successes"]), int(summary["n_run"]), int(summary["n"]))
-        out.update(n_infra=int(summary.get("n_infra", 0)), stop=summary.get("stop", "complete"))
+    if summary is not None:
+        out = rate_summary(summary.successes, summary.n_run, summary.n)
+        out.update(n_infra=summary.n_infra, stop=summary.stop)
     elif successes is None:
         return None
     else:
@@ -67,12 +46,11 @@ def _result(summary: dict[str, Any] | None, commit: str | None, successes: int |
     return out
 
 
-def _paired(outcomes: dict[str, dict[str, bool]], champion: str, challenger: str | None
-            ) -> dict[str, Any] | None:
+def _paired(state: RunState, champion: str, challenger: str | None) -> dict[str, Any] | None:
     if challenger is None:
         return None
-    pc = paired_from_outcomes(outcomes.get(f"train-{champion[:12]}", {}),
-                              outcomes.get(f"train-{challenger[:12]}", {}))
+    pc = paired_from_outcomes(state.evaluation(label_of(champion)).outcomes(),
+                              state.evaluation(label_of(challenger)).outcomes())
     return pc.summary() if pc.n else None
 
 
@@ -85,72 +63,63 @@ def load_status(run_dir: Path) -> dict[str, Any]:
     (``promote``, ``reason``, ``statistic``: the numbers the selector used), ``paired`` (the
     comparison on the cases both ran) and the older flat fields (``champion_successes``, ...).
     """
-    records, spec = _read(run_dir)
-    started = next((r for r in records if r["event"] == "campaign_started"), None)
-    evals = {r["label"]: r for r in records if r["event"] == "evaluation_finished"}
-    outcomes = _outcomes(records)
-    b = started.get("b") if started else None
+    state, spec = _read(run_dir)
+    started = state.started
+    b = started.b if started else None
     rounds = []
-    for r in records:
-        if r["event"] != "round":
-            continue
-        rd = r["round"]
-        dec = rd.get("decision") or {}
-        saved = int(rd.get("saved_rollouts", 0) or 0)
-        champ = _result(rd.get("champion_result"), rd["champion"], rd["champion_successes"], b)
-        chall = _result(rd.get("challenger_result"), rd["challenger"],
-                        rd["challenger_successes"], b, saved)
+    for r in state.rounds:
+        rd = r.round
+        dec = rd.decision
+        promote = bool(dec and dec.promote)
+        reason = dec.reason if dec else ""
+        statistic = dict(dec.statistic) if dec else {}
+        saved = rd.saved_rollouts
+        champ = _result(rd.champion_result, rd.champion, rd.champion_successes, b)
+        chall = _result(rd.challenger_result, rd.challenger, rd.challenger_successes, b, saved)
         rounds.append({
-            "round": rd["index"],
+            "round": rd.index,
             "champion": champ, "challenger": chall,
-            "champion_commit": rd["champion"], "challenger_commit": rd["challenger"],
-            "champion_successes": rd["champion_successes"],
-            "challenger_successes": rd["challenger_successes"],
-            "decision": {"promote": bool(dec.get("promote")), "reason": dec.get("reason", ""),
-                         "statistic": dec.get("statistic", {})},
-            "paired": _paired(outcomes, rd["champion"], rd["challenger"]),
-            "promoted": bool(dec.get("promote")), "reason": dec.get("reason", ""),
-            "statistic": dec.get("statistic", {}),
-            "gate_attempts": rd["attempts"], "summary": rd.get("summary", ""),
-            "saved": saved, "extra_cases": int(rd.get("extra_cases", 0) or 0),
+            "champion_commit": rd.champion, "challenger_commit": rd.challenger,
+            "champion_successes": rd.champion_successes,
+            "challenger_successes": rd.challenger_successes,
+            "decision": {"promote": promote, "reason": reason, "statistic": statistic},
+            "paired": _paired(state, rd.champion, rd.challenger),
+            "promoted": promote, "reason": reason, "statistic": dict(statistic),
+            "gate_attempts": rd.attempts, "summary": rd.summary,
+            "saved": saved, "extra_cases": rd.extra_cases,
         })
-    champion = started["baseline"] if started else None
-    for rd in rounds:
-        if rd["promoted"]:
-            champion = rd["challenger_commit"]
-    base_label = f"train-{started['baseline'][:12]}" if started else None
-    base_ev = evals.get(base_label) if base_label else None
-    rollouts = [r for r in records if r["event"] == "rollout"]
+    champion = started.baseline if started else None
+    for r in state.rounds:
+        if r.round.decision and r.round.decision.promote:
+            champion = r.round.challenger
+    base_ev = state.evaluation(label_of(started.baseline)).finished if started else None
+    rollouts = state.of(RolloutFinished)
     heldout = []
-    for h in (r for r in records if r["event"] == "heldout"):
-        n_run = int(h.get("n_run", h["n"]))
-        heldout.append({"node": h["node"], "commit": h["commit"], "successes": h["successes"],
-                        "n": h["n"], "n_run": n_run,
-                        "ci95": rate_summary(int(h["successes"]), n_run)["ci95"]})
+    for h in state.heldout:
+        heldout.append({"node": h.node, "commit": h.commit, "successes": h.successes,
+                        "n": h.n, "n_run": h.n, "ci95": rate_summary(h.successes, h.n)["ci95"]})
     return {
         "run_dir": str(run_dir),
         "name": spec.get("name"),
         "selector": (spec.get("selector") or {}).get("type"),
         "rounds_planned": spec.get("rounds"),
         "b": b,
-        "baseline": started["baseline"] if started else None,
-        "baseline_successes": base_ev["successes"] if base_ev else None,
-        "baseline_result": (rate_summary(int(base_ev["successes"]),
-                                         int(base_ev.get("n_run", base_ev["n"])),
-                                         int(base_ev["n"])) if base_ev else None),
+        "baseline": started.baseline if started else None,
+        "baseline_successes": base_ev.successes if base_ev else None,
+        "baseline_result": (rate_summary(base_ev.successes, base_ev.ran, base_ev.n)
+                            if base_ev else None),
         "champion": champion,
         "rounds": rounds,
         "heldout": heldout,
-        "rollouts_run": sum(1 for r in rollouts if not r.get("cached")),
-        "rollouts_cached": sum(1 for r in rollouts if r.get("cached")),
-        "rollouts_saved": sum(r.get("saved", 0) for r in records
-                              if r["event"] == "evaluation_finished"),
-        "rollouts_retried": sum(1 for r in rollouts if r.get("attempts", 1) > 1),
-        "rollouts_infra_error": sum(1 for r in rollouts if r.get("exit_reason") == "infra_error"),
-        "cost_usd": round(sum(r.get("cost_usd", 0.0) for r in rollouts), 4),
-        "finished": any(r["event"] == "campaign_finished" for r in records),
-        "stopped": next((r["reason"] for r in reversed(records) if r["event"] == "stopped"),
-                        None),
+        "rollouts_run": sum(1 for r in rollouts if not r.cached),
+        "rollouts_cached": sum(1 for r in rollouts if r.cached),
+        "rollouts_saved": sum(e.saved or 0 for e in state.of(EvaluationFinished)),
+        "rollouts_retried": sum(1 for r in rollouts if r.attempts > 1),
+        "rollouts_infra_error": sum(1 for r in rollouts
+                                    if r.exit_reason == ExitReason.infra_error),
+        "cost_usd": round(sum(r.cost_usd or 0.0 for r in rollouts), 4),
+        "finished": state.is_finished,
+        "stopped": state.stopped.reason if state.stopped else None,
     }
 
 
