@@ -40,6 +40,20 @@ from pathlib import Path
 from typing import Any
 
 from .errors import HevoError
+from .events import (
+    GateChecked,
+    HeldoutResult,
+    JournalError,
+    ProposalMade,
+    RolloutFinished,
+    RoundDecided,
+    RoundRecord,
+    iter_records,
+    parse_event,
+)
+from .models import EvaluationSummary, ExitReason
+from .runstate import EvaluationState, RunState
+from .runstate import load_run as load_state
 from .stats import wilson
 
 #: bumped when the on-demand files change shape: a report written by another version rebuilds
@@ -61,22 +75,19 @@ _TEMPLATES = files("hevo.core") / "templates"
 
 
 def read_journal(run_dir: Path) -> list[dict[str, Any]]:
-    """The journal's whole records; a line still being written (no newline yet) is left out."""
+    """The journal's whole records as written (dicts), for tools and tests; a line still being
+    written (no newline yet) is left out. hevo's own views read the typed
+    :class:`~hevo.core.runstate.RunState` instead."""
     try:
-        data = (run_dir / "journal.jsonl").read_bytes()
-    except OSError:
+        return [r for _, r in iter_records(run_dir / "journal.jsonl")
+                if isinstance(r, dict) and isinstance(r.get("event"), str)]
+    except (OSError, JournalError):
         return []
-    out = []
-    for line in data.split(b"\n")[:-1]:
-        if not line.strip():
-            continue
-        try:
-            rec = json.loads(line)
-        except ValueError:
-            break  # a torn line: the campaign cuts it when it resumes
-        if isinstance(rec, dict) and isinstance(rec.get("event"), str):
-            out.append(rec)
-    return out
+
+
+def rollout_events(state: RunState) -> dict[tuple[str, str], RolloutFinished]:
+    """``(label, case)`` -> the last rollout record of that case."""
+    return {(r.label, r.case): r for r in state.of(RolloutFinished)}
 
 
 def _read_json(path: Path) -> Any:
@@ -121,16 +132,6 @@ def slug_of(case: str) -> str:
     """File-name form of a case key, as :attr:`hevo.core.Case.slug` makes it."""
     task, _, seed = case.rpartition(":")
     return f"{task.replace('/', '__')}__{seed}"
-
-
-def _commit_of(x: Any) -> str | None:
-    if isinstance(x, str) and x:
-        return x
-    if isinstance(x, dict):
-        for k in ("commit", "harness_commit", "sha"):
-            if isinstance(x.get(k), str) and x[k]:
-                return str(x[k])
-    return None
 
 
 def _ci(successes: int, n: int) -> list[float] | None:
@@ -243,44 +244,48 @@ class Urls:
     thumb: Callable[[int, Path, str], str]
 
 
-def _eval_view(x: dict[str, Any]) -> dict[str, Any]:
+def _eval_view(x: EvaluationState) -> dict[str, Any]:
     """One evaluation as the page shows it: cases planned and run, successes, Wilson interval.
 
     An ``infra_error`` rollout is no outcome (it says nothing about the harness): it counts in
     ``infra_errors``, not in ``n_run``. The journal's own counts win when it has them."""
-    rolls = x["rollouts"]
-    outcomes = [r for r in rolls.values() if r.get("exit_reason") != "infra_error"]
-    s = sum(1 for r in outcomes if r.get("success"))
+    rolls = x.rollouts
+    outcomes = [r for r in rolls.values() if r.is_outcome]
+    s = sum(1 for r in outcomes if r.success)
     n_run = len(outcomes)
-    if x["finished"]:
-        s = x["successes"] if x["successes"] is not None else s
-        n_run = x["n_run"] if x["n_run"] is not None else n_run
-    n = x["n"] if x["n"] is not None else n_run + int(x["saved"] or 0)
-    ci = x.get("ci95")
-    if not (isinstance(ci, list | tuple) and len(ci) == 2
-            and all(isinstance(v, int | float) for v in ci)):
+    fin = x.finished
+    saved = (fin.saved or 0) if fin is not None else 0
+    if fin is not None:
+        s, n_run = fin.successes, fin.ran
+    planned = x.planned
+    n = planned if planned is not None else n_run + saved
+    ci: Sequence[float] | None = fin.ci95 if fin is not None else None
+    if ci is None:
         ci = _ci(s, n_run)
-    return {"label": x["label"], "commit": x["commit"], "set": x["set"], "successes": s,
+    stop = fin.stop if fin is not None else None
+    return {"label": x.label, "commit": x.commit, "set": x.which, "successes": s,
             "n": n, "n_run": n_run, "ci95": [round(float(c), 4) for c in ci] if ci else None,
-            "saved": int(x["saved"] or 0), "finished": bool(x["finished"]),
-            "stop": x["stop"] if x["stop"] not in (None, "complete") else None,
+            "saved": saved, "finished": fin is not None,
+            "stop": stop if stop not in (None, "complete") else None,
             "infra_errors": len(rolls) - len(outcomes),
-            "cost_usd": round(sum(float(r.get("cost_usd") or 0) for r in rolls.values()), 6)}
+            "cost_usd": round(sum(float(r.cost_usd or 0) for r in rolls.values()), 6)}
 
 
-def _result_view(res: Any, fallback: dict[str, Any] | None) -> dict[str, Any] | None:
+def _result_view(res: EvaluationSummary | None, fallback: dict[str, Any] | None
+                 ) -> dict[str, Any] | None:
     """A round's own record of an evaluation (``champion_result``/``challenger_result``: the
     counts its decision used), over the evaluation's journal view."""
-    if not isinstance(res, dict) or _num(res.get("n_run")) is None:
+    if res is None:
         return fallback
-    s, n_run = _num(res.get("successes")) or 0, _num(res.get("n_run")) or 0
+    s, n_run = res.successes or 0, res.n_run
     out = dict(fallback or {})
-    out.update({"successes": s, "n_run": n_run, "n": _num(res.get("n")) or n_run,
+    out.update({"successes": s, "n_run": n_run, "n": res.n or n_run,
                 "ci95": _ci(s, n_run),
-                "stop": res.get("stop") if res.get("stop") not in (None, "complete") else None,
-                "infra_errors": _num(res.get("n_infra")) or out.get("infra_errors", 0)})
-    out.setdefault("label", res.get("label"))
-    out.setdefault("commit", res.get("commit"))
+                "stop": res.stop if res.stop not in (None, "complete") else None,
+                "infra_errors": res.n_infra or out.get("infra_errors", 0)})
+    given = res.model_fields_set  # an older journal's summary may lack its label and commit
+    out.setdefault("label", res.label if "label" in given else None)
+    out.setdefault("commit", res.commit if "commit" in given else None)
     out.setdefault("finished", True)
     out.setdefault("saved", max(0, out["n"] - n_run))
     return out
@@ -313,62 +318,18 @@ def _pid_alive(pid: int) -> bool:
 
 def load_run(run_dir: Path, idx: int, urls: Urls, git: GitReader | None = None,
              live_dirs: Sequence[Path] = ()) -> dict[str, Any]:
-    """Everything the page shows about one run directory, from its journal, spec, records' index
-    and the harness repository."""
-    recs = read_journal(run_dir)
-    spec = _read_json(run_dir / "spec.json") or {}
-    started = next((r for r in recs if r["event"] == "campaign_started"), None) or {}
-    baseline = _commit_of(started.get("baseline"))
-
-    evals: dict[str, dict[str, Any]] = {}
-
-    def ev(label: str, commit: Any = None) -> dict[str, Any]:
-        x = evals.setdefault(label, {"label": label, "commit": None, "set": label.split("-")[0],
-                                     "n": None, "n_run": None, "successes": None, "saved": 0,
-                                     "finished": False, "stop": None, "ci95": None,
-                                     "rollouts": {}, "t0": None})
-        if x["commit"] is None and _commit_of(commit):
-            x["commit"] = _commit_of(commit)
-        return x
-
-    gates: list[dict[str, Any]] = []
-    proposals: list[dict[str, Any]] = []
-    rounds: dict[int, dict[str, Any]] = {}
-    heldout: dict[str, dict[str, Any]] = {}
-    finished = stopped = None
-    for r in recs:
-        e = r["event"]
-        label = r.get("label")
-        if e == "evaluation_started" and isinstance(label, str):
-            x = ev(label, r.get("commit"))
-            x["n"] = _num(r.get("n"))
-            x["t0"] = r.get("t")
-        elif e == "rollout" and isinstance(label, str) and isinstance(r.get("case"), str):
-            ev(label)["rollouts"][r["case"]] = r
-        elif e == "evaluation_finished" and isinstance(label, str):
-            x = ev(label, r.get("commit"))
-            x["finished"] = True
-            x["successes"] = _num(r.get("successes"))
-            x["n_run"] = _num(r.get("n_run", r.get("n")))
-            x["saved"] = _num(r.get("saved")) or 0
-            if "n_run" in r and _num(r.get("n")) is not None:
-                x["n"] = _num(r.get("n"))
-            x["ci95"] = r.get("ci95")
-            x["stop"] = next((r[k] for k in ("stop_reason", "stop", "stopped") if r.get(k)), None)
-        elif e == "proposal":
-            proposals.append(r)
-        elif e == "gate":
-            gates.append(r)
-        elif e == "round" and isinstance(r.get("round"), dict):
-            idx_ = _num(r["round"].get("index"))
-            if idx_ is not None:
-                rounds[idx_] = r
-        elif e == "heldout" and _commit_of(r.get("commit")):
-            heldout[str(r.get("node"))] = r
-        elif e == "campaign_finished":
-            finished = r
-        elif e == "stopped":
-            stopped = r
+    """Everything the page shows about one run directory, from its journal's
+    :class:`~hevo.core.runstate.RunState`, its spec, records' index and the harness
+    repository."""
+    state, spec = load_state(run_dir)
+    started = state.started
+    baseline = (started.baseline or None) if started else None
+    evals = state.evaluations
+    gates = state.of(GateChecked)
+    proposals = state.of(ProposalMade)
+    rounds: dict[int, RoundDecided] = {r.round.index: r for r in state.rounds}
+    heldout: dict[str, HeldoutResult] = {h.node: h for h in state.heldout if h.commit}
+    finished, stopped = state.finished, state.stopped
     views = {k: _eval_view(x) for k, x in evals.items()}
 
     def view_of(commit: str | None, which: str = "train") -> dict[str, Any] | None:
@@ -378,18 +339,18 @@ def load_run(run_dir: Path, idx: int, urls: Urls, git: GitReader | None = None,
     tasks = {w: list((spec.get(w) or {}).get("tasks") or []) for w in ("train", "heldout")}
     case_lists: dict[str, list[str]] = {}
     for w in ("train", "heldout"):
-        case_lists[w] = _case_order((c for x in evals.values() if x["set"] == w
-                                     for c in x["rollouts"]), tasks[w])
+        case_lists[w] = _case_order((c for x in evals.values() if x.which == w
+                                     for c in x.rollouts), tasks[w])
     codes: dict[str, str] = {}
     for label, x in evals.items():
-        cl = case_lists.get(x["set"])
+        cl = case_lists.get(x.which)
         if cl is None:
             continue
-        rolls = x["rollouts"]
+        rolls = x.rollouts
         codes[label] = "".join(
             "." if c not in rolls else
-            CODES["success"] if rolls[c].get("success") else
-            CODES.get(str(rolls[c].get("exit_reason")), "0") for c in cl)
+            CODES["success"] if rolls[c].success else
+            CODES.get(_exit(rolls[c].exit_reason), "0") for c in cl)
 
     # ---- rounds, including one in progress
     round_list: list[dict[str, Any]] = []
@@ -397,42 +358,41 @@ def load_run(run_dir: Path, idx: int, urls: Urls, git: GitReader | None = None,
     champ_at: dict[int, str | None] = {}
     for t in sorted(rounds):
         r = rounds[t]
-        rd = r["round"]
-        dec = _dict(rd.get("decision"))
-        champ = _commit_of(rd.get("champion")) or champion
-        chall = _commit_of(rd.get("challenger"))
+        rd = r.round
+        dec = rd.decision
+        champ = rd.champion or champion
+        chall = rd.challenger or None
         champ_at[t] = champ
-        promoted = bool(dec.get("promote")) and chall is not None
+        promoted = bool(dec and dec.promote) and chall is not None
         round_list.append({
             "index": t, "champion": champ, "challenger": chall, "pending": None,
             "promoted": promoted, "decision": "promoted" if promoted else
             ("gate" if chall is None else "rejected"),
-            "reason": str(dec.get("reason", "")), "statistic": dec.get("statistic") or {},
-            "attempts": _num(rd.get("attempts")), "summary": str(rd.get("summary", "")),
-            "saved": _num(rd.get("saved_rollouts")) or 0,
-            "champion_eval": _result_view(rd.get("champion_result"),
+            "reason": dec.reason if dec else "", "statistic": dict(dec.statistic) if dec else {},
+            "attempts": rd.attempts, "summary": rd.summary,
+            "saved": rd.saved_rollouts,
+            "champion_eval": _result_view(rd.champion_result,
                                           view_of(champ) or _fallback_eval(rd, "champion")),
-            "challenger_eval": _result_view(rd.get("challenger_result"), view_of(chall) or (
+            "challenger_eval": _result_view(rd.challenger_result, view_of(chall) or (
                 _fallback_eval(rd, "challenger") if chall else None)),
-            "extra_cases": _num(rd.get("extra_cases")) or 0,
-            "timings": r.get("timings") or {},
-            "extra": {k: v for k, v in rd.items() if k not in _ROUND_KNOWN},
+            "extra_cases": rd.extra_cases,
+            "timings": dict(r.timings),
+            "extra": {},  # a round record has no field its model does not name
         })
         if promoted:
             champion = chall
-    done_rounds = max(rounds) if rounds else 0
-    later = sorted({_num(g.get("round")) or 0 for g in gates + proposals} - {0})
-    for t in [t for t in later if t > done_rounds]:
-        passed = next((g for g in gates if g.get("round") == t and g.get("passed")), None)
-        chall = _commit_of(passed.get("commit")) if passed else None
+    for rs in state.pending_rounds():
+        t = rs.index
+        passed = rs.passed
+        chall = (passed.commit or None) if passed else None
         champ_at[t] = champion
         cv = view_of(chall)
         round_list.append({
             "index": t, "champion": champion, "challenger": chall,
             "pending": "evaluating" if cv else ("gated" if passed else "proposing"),
             "promoted": False, "decision": "pending", "reason": "", "statistic": {},
-            "attempts": sum(1 for g in gates if g.get("round") == t),
-            "summary": str(passed.get("summary", "")) if passed else "", "saved": 0,
+            "attempts": len(rs.gates),
+            "summary": passed.summary if passed else "", "saved": 0,
             "champion_eval": view_of(champion), "challenger_eval": cv, "timings": {},
             "extra_cases": 0, "extra": {}})
 
@@ -454,38 +414,38 @@ def load_run(run_dir: Path, idx: int, urls: Urls, git: GitReader | None = None,
     if baseline:
         node(baseline, baseline, "baseline", None)["summary"] = "baseline"
     for g in gates:
-        t = _num(g.get("round")) or 0
-        c = _commit_of(g.get("commit"))
-        key = c or f"r{t:03d}-a{_num(g.get('attempt')) or 0}"
-        n = node(key, c, "gate" if not g.get("passed") else "evaluating", t)
-        n["summary"] = n["summary"] or str(g.get("summary") or "")
-        res = _dict(g.get("result"))
+        t = g.round
+        c = g.commit or None
+        key = c or f"r{t:03d}-a{g.attempt}"
+        n = node(key, c, "gate" if not g.passed else "evaluating", t)
+        n["summary"] = n["summary"] or g.summary
+        res = g.result
+        prop = next((p for p in proposals if p.round == g.round and p.attempt == g.attempt),
+                    None)
         n["attempts"].append({
-            "round": t, "attempt": _num(g.get("attempt")), "passed": bool(g.get("passed")),
-            "failures": list(g.get("failures") or []), "reasons": list(g.get("reasons") or []),
-            "changed_paths": list(res.get("changed_paths") or []),
-            "tests_output": str(res.get("tests_output") or "")[-TEXT_CHARS:],
-            "wall_s": res.get("wall_s"),
-            "proposal": next((str(p.get("message") or "")[:TEXT_CHARS] for p in proposals
-                              if p.get("round") == g.get("round")
-                              and p.get("attempt") == g.get("attempt")), ""),
-            "error": next((p.get("error") for p in proposals if p.get("round") == g.get("round")
-                           and p.get("attempt") == g.get("attempt")), None)})
+            "round": t, "attempt": g.attempt, "passed": g.passed,
+            "failures": list(g.failures), "reasons": list(g.reasons),
+            "changed_paths": list(res.changed_paths) if res else [],
+            "tests_output": res.tests_output[-TEXT_CHARS:] if res else "",
+            "wall_s": res.wall_s if res is not None and "wall_s" in res.model_fields_set
+            else None,
+            "proposal": prop.message[:TEXT_CHARS] if prop else "",
+            "error": prop.error if prop else None})
         if n["parent"] is None:
             n["parent"] = champ_at.get(t, champion)
-    for rd in round_list:
-        c = rd["challenger"]
+    for row in round_list:
+        c = row["challenger"]
         if c is None:
             continue
-        kind = "promoted" if rd["promoted"] else ("evaluating" if rd["pending"] else "rejected")
-        n = node(c, c, kind, rd["index"])
-        n["summary"] = n["summary"] or rd["summary"]
-        n["result"] = rd["challenger_eval"]  # the counts its decision used
+        kind = "promoted" if row["promoted"] else ("evaluating" if row["pending"] else "rejected")
+        n = node(c, c, kind, row["index"])
+        n["summary"] = n["summary"] or row["summary"]
+        n["result"] = row["challenger_eval"]  # the counts its decision used
         if n["parent"] is None:
-            n["parent"] = rd["champion"]
-        if not rd["pending"]:
-            n["decision"] = {"round": rd["index"], "promote": rd["promoted"],
-                             "reason": rd["reason"], "statistic": rd["statistic"]}
+            n["parent"] = row["champion"]
+        if not row["pending"]:
+            n["decision"] = {"round": row["index"], "promote": row["promoted"],
+                             "reason": row["reason"], "statistic": row["statistic"]}
     for n in nodes.values():
         if n["kind"] == "evaluating" and not any(r["challenger"] == n["commit"] and r["pending"]
                                                  for r in round_list):
@@ -508,56 +468,52 @@ def load_run(run_dir: Path, idx: int, urls: Urls, git: GitReader | None = None,
         n["author"] = meta.get("author")
         n["train"] = n.pop("result", None) or view_of(c)
         n["heldout"] = [{"node": k, **(view_of(c, "heldout") or {})} for k, h in heldout.items()
-                        if _commit_of(h.get("commit")) == c]
+                        if h.commit == c]
         n["in_repo"] = bool(meta)
 
     # ---- held-out, cost, live views
     held = []
     for name, h in heldout.items():
-        c = _commit_of(h.get("commit"))
+        c = h.commit
         v = view_of(c, "heldout")
-        s, n_ = _num(h.get("successes")), _num(h.get("n_run", h.get("n")))
-        if v is None and s is not None and n_:
-            v = {"label": f"heldout-{(c or '')[:12]}", "successes": s, "n": _num(h.get("n")),
-                 "n_run": n_, "ci95": _ci(s, n_)}
+        if v is None and h.n:
+            v = {"label": f"heldout-{c[:12]}", "successes": h.successes, "n": h.n,
+                 "n_run": h.n, "ci95": _ci(h.successes, h.n)}
         held.append({"node": name, "commit": c, **(v or {})})
-    rolls = [r for r in recs if r["event"] == "rollout"]
+    done_rolls = state.of(RolloutFinished)
     cost = {
-        "agent_usd": round(sum(float(r.get("cost_usd") or 0) for r in rolls), 6),
-        "optimizer_usd": round(sum(float(p.get("cost_usd") or 0) for p in proposals), 6),
-        "agent_tokens": sum(int(r.get("tokens") or 0) for r in rolls),
-        "optimizer_tokens": sum(int((p.get("usage") or {}).get("input_tokens") or 0)
-                                + int((p.get("usage") or {}).get("output_tokens") or 0)
+        "agent_usd": round(sum(float(r.cost_usd or 0) for r in done_rolls), 6),
+        "optimizer_usd": round(sum(float(p.cost_usd or 0) for p in proposals), 6),
+        "agent_tokens": sum(int(r.tokens or 0) for r in done_rolls),
+        "optimizer_tokens": sum(p.usage.input_tokens + p.usage.output_tokens
                                 for p in proposals),
-        "rollouts_run": sum(1 for r in rolls if not r.get("cached")),
-        "rollouts_cached": sum(1 for r in rolls if r.get("cached")),
+        "rollouts_run": sum(1 for r in done_rolls if not r.cached),
+        "rollouts_cached": sum(1 for r in done_rolls if r.cached),
         "rollouts_saved": sum(v["saved"] for v in views.values()),
-        "rollouts_retried": sum(1 for r in rolls if (_num(r.get("attempts")) or 1) > 1),
-        "infra_errors": sum(1 for r in rolls if r.get("exit_reason") == "infra_error"),
-        "rollout_s": round(sum(float(r.get("wall_s") or 0) for r in rolls), 1),
-        "campaign_s": round(float(recs[-1].get("t", 0)) - float(recs[0].get("t", 0)), 1)
-        if len(recs) > 1 else 0.0,
-        "proposals": len(proposals), "gate_rejections": sum(1 for g in gates
-                                                            if not g.get("passed")),
+        "rollouts_retried": sum(1 for r in done_rolls if r.attempts > 1),
+        "infra_errors": sum(1 for r in done_rolls if r.exit_reason == ExitReason.infra_error),
+        "rollout_s": round(sum(float(r.wall_s or 0) for r in done_rolls), 1),
+        "campaign_s": round(state.last_t - state.first_t, 1) if len(state.events) > 1 else 0.0,
+        "proposals": len(proposals), "gate_rejections": sum(1 for g in gates if not g.passed),
     }
     cost["total_usd"] = round(cost["agent_usd"] + cost["optimizer_usd"], 6)
     live = _live_views(live_dirs, evals) if live_dirs else []
 
     base_view = view_of(baseline)
     champ_view = view_of(champion)
-    state = ("finished" if finished else f"stopped: {stopped.get('reason', '')}" if stopped
-             else "in progress" if recs else "not started")
+    run_state = ("finished" if finished else f"stopped: {stopped.reason}" if stopped
+                 else "in progress" if state.events else "not started")
     return {
         "id": idx, "dir": str(run_dir), "name": spec.get("name") or run_dir.name,
         "selector": (spec.get("selector") or {}).get("type"),
         "agent": (spec.get("agent") or {}).get("type"),
         "optimizer": (spec.get("optimizer") or {}).get("type"),
         "simulator": (spec.get("simulator") or {}).get("type"),
-        "b": _num(started.get("b")), "rounds_planned": _num(spec.get("rounds",
-                                                                  started.get("rounds"))),
-        "baseline": baseline, "champion": champion, "state": state,
-        "finished": finished is not None, "harness": started.get("harness"),
-        "harness_found": bool(git and git.repo), "started_t": started.get("t"),
+        "b": started.b if started else None,
+        "rounds_planned": _num(spec.get("rounds", started.rounds if started else None)),
+        "baseline": baseline, "champion": champion, "state": run_state,
+        "finished": finished is not None, "harness": started.harness if started else None,
+        "harness_found": bool(git and git.repo), "started_t": started.t if started else None,
         "baseline_eval": base_view, "champion_eval": champ_view,
         "cases": {w: [[c, slug_of(c)] for c in cl] for w, cl in case_lists.items()},
         "evals": views, "codes": codes, "rounds": round_list,
@@ -568,24 +524,21 @@ def load_run(run_dir: Path, idx: int, urls: Urls, git: GitReader | None = None,
     }
 
 
-_ROUND_KNOWN = {"index", "champion", "challenger", "gate", "attempts", "champion_successes",
-                "challenger_successes", "decision", "summary", "usage", "saved_rollouts",
-                "champion_result", "challenger_result", "extra_cases"}
+def _exit(reason: ExitReason | None) -> str:
+    return reason.value if reason is not None else ""
 
 
-def _fallback_eval(rd: dict[str, Any], who: str) -> dict[str, Any] | None:
+def _fallback_eval(rd: RoundRecord, who: str) -> dict[str, Any] | None:
     """A round's own counts when the evaluation's journal records are not there."""
-    s = _num(rd.get(f"{who}_successes"))
-    obj = _dict(rd.get(who))
-    s = _num(obj.get("successes")) if s is None else s
-    n = _num(obj.get("n_run", obj.get("n")))
+    s = rd.champion_successes if who == "champion" else rd.challenger_successes
     if s is None:
         return None
-    return {"successes": s, "n": _num(obj.get("n")) or n, "n_run": n,
-            "ci95": _ci(s, n or 0), "saved": 0, "finished": True}
+    return {"successes": s, "n": None, "n_run": None, "ci95": None, "saved": 0,
+            "finished": True}
 
 
-def _live_views(dirs: Sequence[Path], evals: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
+def _live_views(dirs: Sequence[Path], evals: dict[str, EvaluationState]
+                ) -> list[dict[str, Any]]:
     """Live views (``core/live.py`` announcements) of rollouts of this run that still run."""
     from .live import read_views
 
@@ -595,10 +548,10 @@ def _live_views(dirs: Sequence[Path], evals: dict[str, dict[str, Any]]) -> list[
             continue
         for v in read_views(d):
             x = evals.get(v.label)
-            if x is None or x["finished"] or not v.url.startswith(("http://", "https://")):
+            if x is None or x.is_finished or not v.url.startswith(("http://", "https://")):
                 continue
-            done = x["rollouts"].get(v.case)
-            if done is not None and float(done.get("t", 0)) >= v.started:
+            done = x.rollouts.get(v.case)
+            if done is not None and float(done.t or 0) >= v.started:
                 continue  # that rollout has finished since the view opened
             if not _pid_alive(v.pid):
                 continue
@@ -630,14 +583,15 @@ def _repo_key(run_dir: Path) -> str:
             first = f.readline()
     except OSError:
         first = b""
+    harness: str | None = None
     try:
-        started = json.loads(first) if first.endswith(b"\n") else {}
-    except ValueError:
-        started = {}
-    if not isinstance(started, dict) or started.get("event") != "campaign_started":
-        started = {}
+        started = parse_event(json.loads(first)) if first.endswith(b"\n") else None
+    except (ValueError, JournalError):
+        started = None
+    if started is not None and started.event == "campaign_started":
+        harness = started.harness
     spec = _read_json(run_dir / "spec.json") or {}
-    return str(started.get("harness") or (spec.get("harness") or {}).get("repo") or "")
+    return str(harness or (spec.get("harness") or {}).get("repo") or "")
 
 
 def _signature_meanings() -> dict[str, str]:
@@ -672,7 +626,7 @@ def record_path(run_dir: Path, label: str, slug: str) -> Path | None:
 
 
 def rollout_payload(run_dir: Path, idx: int, label: str, slug: str, urls: Urls,
-                    journal_event: dict[str, Any] | None = None) -> dict[str, Any] | None:
+                    journal_event: RolloutFinished | None = None) -> dict[str, Any] | None:
     """One rollout for the page: its record (bounded), signature and frames (thumbnail and
     original URLs), or None when there is no record."""
     path = record_path(run_dir, label, slug)
@@ -740,7 +694,6 @@ def rollout_payload(run_dir: Path, idx: int, label: str, slug: str, urls: Urls,
     err, c2 = _cut(str(raw.get("error") or ""), TEXT_CHARS)
     case = _dict(raw.get("case"))
     usage = _dict(raw.get("usage"))
-    ev = journal_event or {}
     return {
         "label": label, "slug": slug, "case": f"{case.get('task')}:{case.get('seed')}",
         "harness_commit": raw.get("harness_commit"), "agent": raw.get("agent"),
@@ -749,7 +702,8 @@ def rollout_payload(run_dir: Path, idx: int, label: str, slug: str, urls: Urls,
         "tool_calls": raw.get("tool_calls"), "attempts": raw.get("attempts"),
         "cached": bool(raw.get("cached")), "instruction": str(raw.get("instruction") or ""),
         "error": err or None, "tokens": int(usage.get("input_tokens") or 0)
-        + int(usage.get("output_tokens") or 0), "cost_usd": ev.get("cost_usd"),
+        + int(usage.get("output_tokens") or 0),
+        "cost_usd": journal_event.cost_usd if journal_event is not None else None,
         "truncated": raw.get("truncated") or {}, "cut_chars": cut_text + c2,
         "timeline": timeline, "frames": frames,
         "final_frame": len(frames) - 1 if frames else None,
@@ -902,10 +856,9 @@ def write_html_report(paths: Sequence[Path], out: Path | None = None) -> dict[st
         todo.clear()
 
     for i, (run_dir, run) in enumerate(zip(runs, model["runs"], strict=True)):
-        events = {(r.get("label"), r.get("case")): r for r in read_journal(run_dir)
-                  if r["event"] == "rollout"}
+        events = rollout_events(RunState.load(run_dir))
         for (label, case), ev in sorted(events.items(), key=lambda kv: str(kv[0])):
-            if not isinstance(label, str) or label not in run["evals"]:
+            if label not in run["evals"]:
                 continue
             slug = slug_of(str(case))
             rec = record_path(run_dir, label, slug)

@@ -29,6 +29,8 @@ from urllib.parse import quote, unquote, urlsplit
 
 from . import html_report as hr
 from .errors import HevoError
+from .events import RolloutFinished
+from .runstate import RunState
 
 _LOOPBACK = {"127.0.0.1", "localhost", "::1"}
 CSP = ("default-src 'none'; script-src 'self' 'unsafe-inline'; style-src 'unsafe-inline'; "
@@ -48,7 +50,8 @@ class ReportServer:
         self.runs = hr.discover_runs(self.paths)  # raises a HevoError naming the fix
         self._lock = threading.Lock()
         self._gits: dict[str, hr.GitReader] = {}
-        self._cache: tuple[str, dict[str, Any], list[dict[tuple[Any, Any], dict[str, Any]]]] | None
+        self._cache: tuple[str, dict[str, Any],
+                           list[dict[tuple[str, str], RolloutFinished]]] | None
         self._cache = None
         self._thumbs: OrderedDict[tuple[str, int], bytes] = OrderedDict()
         self._make_thumb = hr._thumbnailer()
@@ -106,8 +109,7 @@ class ReportServer:
             model = hr.build_model(self.runs, self.urls, "serve", self._gits, self.live_dirs)
             model["version"] = v
             model["poll_ms"] = self.poll_ms
-            events = [{(r.get("label"), r.get("case")): r for r in hr.read_journal(d)
-                       if r["event"] == "rollout"} for d in self.runs]
+            events = [hr.rollout_events(RunState.load(d)) for d in self.runs]
             self._cache = (v, model, events)
             return model
 
