@@ -37,7 +37,6 @@ from pydantic import (
 
 from .errors import HevoError
 from .models import (
-    Decision,
     EvaluationSummary,
     ExitReason,
     GateCheck,
@@ -179,6 +178,16 @@ class GateChecked(Event):
     result: GateResult | None = None
 
 
+class DecisionRecord(Record):
+    """A round's decision as the journal keeps it: :class:`hevo.core.models.Decision`'s
+    fields, with defaults for what older journals lack."""
+
+    promote: bool = False
+    reason: str = ""
+    statistic: dict[str, float] = Field(default_factory=dict)
+    request: int = 0
+
+
 class RoundRecord(Record):
     """A decided round as the journal keeps it: the fields of :class:`hevo.core.models.Round`,
     with defaults for what older journals lack (:meth:`to_round` gives the model back)."""
@@ -190,7 +199,7 @@ class RoundRecord(Record):
     attempts: int | None = None
     champion_successes: int | None = None
     challenger_successes: int | None = None
-    decision: Decision | None = None
+    decision: DecisionRecord | None = None
     summary: str = ""
     usage: Usage = Usage()
     saved_rollouts: int = 0
@@ -238,11 +247,22 @@ class SelectionExtraCases(Event):
 
 
 class HeldoutResult(Event):
+    """One node's held-out result. ``n_run`` and ``ci95`` are not written by this hevo; they
+    are read where a journal has them (its readers always accepted them)."""
+
+    optional: ClassVar[frozenset[str]] = frozenset({"n_run", "ci95"})
     event: Literal["heldout"] = "heldout"
     node: str
     commit: str
     successes: int
     n: int
+    n_run: int | None = None
+    ci95: tuple[float, float] | None = None
+
+    @property
+    def ran(self) -> int:
+        """Cases with an outcome: ``n_run`` where the journal has it, else ``n``."""
+        return self.n if self.n_run is None else self.n_run
 
 
 class Stopped(Event):
@@ -256,9 +276,9 @@ class Stopped(Event):
 
 class CampaignFinished(Event):
     event: Literal["campaign_finished"] = "campaign_finished"
-    champion: str
-    baseline: str
-    rounds: int
+    champion: str | None = None
+    baseline: str | None = None
+    rounds: int | None = None
 
 
 AnyEvent: TypeAlias = Annotated[

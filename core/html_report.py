@@ -476,9 +476,9 @@ def load_run(run_dir: Path, idx: int, urls: Urls, git: GitReader | None = None,
     for name, h in heldout.items():
         c = h.commit
         v = view_of(c, "heldout")
-        if v is None and h.n:
+        if v is None and h.ran:
             v = {"label": f"heldout-{c[:12]}", "successes": h.successes, "n": h.n,
-                 "n_run": h.n, "ci95": _ci(h.successes, h.n)}
+                 "n_run": h.ran, "ci95": _ci(h.successes, h.ran)}
         held.append({"node": name, "commit": c, **(v or {})})
     done_rolls = state.of(RolloutFinished)
     cost = {

@@ -97,7 +97,8 @@ def load_status(run_dir: Path) -> dict[str, Any]:
     heldout = []
     for h in state.heldout:
         heldout.append({"node": h.node, "commit": h.commit, "successes": h.successes,
-                        "n": h.n, "n_run": h.n, "ci95": rate_summary(h.successes, h.n)["ci95"]})
+                        "n": h.n, "n_run": h.ran,
+                        "ci95": rate_summary(h.successes, h.ran)["ci95"]})
     return {
         "run_dir": str(run_dir),
         "name": spec.get("name"),

@@ -13,8 +13,9 @@ finished ones alone. A killed sweep kills its campaigns with it (``PR_SET_PDEATH
 ``--ray-address``. The executor is no part of a campaign's identity, so a sweep started locally
 may resume on Ray.
 
-The report reads only the campaigns' journals, through :func:`read_campaign`, which tolerates
-old and new journal fields (``n_run``, ``ci95``, ``champion_result``... where they exist).
+The report reads only the campaigns' journals, through :func:`read_campaign` and each one's
+:class:`~hevo.core.runstate.RunState`, which reads old and new journal fields (``n_run``,
+``ci95``, ``champion_result``... where they exist).
 Intervals over repeats are Student-t 95% intervals of the mean (none for a single repeat).
 """
 
@@ -38,7 +39,16 @@ from typing import IO, Any
 import yaml
 
 from .errors import HevoError, ResumeError, SpecError
+from .events import (
+    HeldoutResult,
+    JournalError,
+    RolloutFinished,
+    RoundDecided,
+    parse_event,
+    read_spec,
+)
 from .journal import atomic_write
+from .runstate import RunState, label_of, load_run
 
 MANIFEST = "sweep.json"
 MANIFEST_VERSION = 1
@@ -223,8 +233,7 @@ def load_manifest(sweep_dir: Path) -> dict[str, Any]:
 
 
 def _finished(run_dir: Path) -> bool:
-    j = run_dir / "journal.jsonl"
-    return j.is_file() and '"event":"campaign_finished"' in j.read_text()
+    return (run_dir / "journal.jsonl").is_file() and RunState.load(run_dir).is_finished
 
 
 def _die_with_parent() -> None:  # pragma: no cover - runs in the child
@@ -291,7 +300,7 @@ class Sweep:
             repos[spec.harness.repo] = spec.harness.init_from
             stored = p.results_dir / "spec.json"
             if stored.exists():
-                old = redact_json(json.loads(stored.read_text()))
+                old = redact_json(read_spec(p.results_dir))  # its schema version checked
                 new = redact_json(dump_resolved(spec))
                 diff = sorted(k for k in set(old) | set(new)
                               if k not in MUTABLE_FIELDS and old.get(k) != new.get(k))
@@ -397,20 +406,18 @@ class Sweep:
         r.offset += end
         for line in data[:end].splitlines():
             try:
-                rec = json.loads(line)
-            except ValueError:
-                continue
+                rec = parse_event(json.loads(line))
+            except (ValueError, JournalError):
+                continue  # a progress line less; the campaign's own run reports the problem
             head = f"[{done}/{total} finished, {n_running} running] {r.planned.name}:"
-            if rec.get("event") == "round":
-                rd = rec.get("round") or {}
-                dec = rd.get("decision") or {}
-                what = ("promoted" if dec.get("promote") else
-                        "no challenger" if rd.get("challenger") is None else "rejected")
-                self.say(f"{head} round {rd.get('index')}: {what} ({rd.get('champion_successes')}"
-                         f" -> {rd.get('challenger_successes')})")
-            elif rec.get("event") == "heldout":
-                self.say(f"{head} held-out {rec.get('node')}: {rec.get('successes')}/"
-                         f"{rec.get('n_run', rec.get('n'))}")
+            if isinstance(rec, RoundDecided):
+                rd = rec.round
+                what = ("promoted" if rd.decision and rd.decision.promote else
+                        "no challenger" if rd.challenger is None else "rejected")
+                self.say(f"{head} round {rd.index}: {what} ({rd.champion_successes}"
+                         f" -> {rd.challenger_successes})")
+            elif isinstance(rec, HeldoutResult):
+                self.say(f"{head} held-out {rec.node}: {rec.successes}/{rec.ran}")
 
     # ------------------------------------------------------------------ ray
     def _ray_section(self, address: str) -> dict[str, Any]:
@@ -470,100 +477,65 @@ def _rate(successes: Any, n: Any) -> float | None:
     return successes / n
 
 
-def _ran(rec: dict[str, Any]) -> int | None:
-    """Cases with an outcome in an evaluation record: ``n_run`` where the journal has it, else
-    ``n`` (which then counted the rollouts that ran)."""
-    v = rec.get("n_run", rec.get("n"))
-    return v if isinstance(v, int) else None
-
-
-def _summary_ran(summary: Any, default: int | None) -> int | None:
-    if isinstance(summary, dict):
-        v = summary.get("n_run", summary.get("n"))
-        if isinstance(v, int):
-            return v
-    return default
-
-
 def read_campaign(run_dir: Path) -> dict[str, Any]:
-    """Every number the sweep report uses, from one campaign's ``spec.json`` and journal alone.
+    """Every number the sweep report uses, from one campaign's ``spec.json`` and journal alone
+    (its :class:`~hevo.core.runstate.RunState`).
 
-    Tolerates old and new journal fields: a rate is successes over the cases that have an
-    outcome (``n_run`` where recorded, else ``n``); a round's denominators come from its
+    Old and new journal fields: a rate is successes over the cases that have an outcome
+    (``n_run`` where recorded, else ``n``); a round's denominators come from its
     ``champion_result``/``challenger_result`` where recorded, else from B and the rollouts
-    saved. A torn last line (a campaign killed mid-write) is skipped.
+    saved. A torn last line (a campaign killed mid-write) is left out.
     """
-    jpath = run_dir / "journal.jsonl"
-    records: list[dict[str, Any]] = []
-    if jpath.is_file():
-        for line in jpath.read_text().splitlines():
-            try:
-                records.append(json.loads(line))
-            except ValueError:
-                break
-    spec = json.loads((run_dir / "spec.json").read_text()) if (run_dir / "spec.json").is_file() \
-        else {}
-    started = next((r for r in records if r.get("event") == "campaign_started"), None)
-    b = started.get("b") if started else None
-    evals: dict[str, dict[str, Any]] = {}
-    for r in records:
-        if r.get("event") == "evaluation_finished" and isinstance(r.get("label"), str):
-            evals[r["label"]] = r
-    baseline = started.get("baseline") if started else None
+    state, spec = load_run(run_dir)
+    started = state.started
+    b = started.b if started else None
+    baseline = started.baseline if started else None
 
     def train_of(sha: str | None) -> dict[str, Any]:
-        ev = evals.get(f"train-{(sha or '')[:12]}") if sha else None
+        ev = state.evaluation(label_of(sha)).finished if sha else None
         if ev is None:
             return {"successes": None, "n": None, "rate": None, "partial": False}
-        ran = _ran(ev)
-        partial = bool(ev.get("saved")) or ev.get("stop") not in (None, "complete")
-        return {"successes": ev.get("successes"), "n": ran,
-                "rate": _rate(ev.get("successes"), ran), "partial": partial}
+        partial = bool(ev.saved) or ev.stop not in (None, "complete")
+        return {"successes": ev.successes, "n": ev.ran, "rate": _rate(ev.successes, ev.ran),
+                "partial": partial}
 
     base_train = train_of(baseline)
     trajectory = []
     champion, champion_round = baseline, 0
     final = dict(base_train)
     promotions = 0
-    for r in records:
-        if r.get("event") != "round":
-            continue
-        rd = r.get("round") or {}
-        dec = rd.get("decision") or {}
-        promoted = bool(dec.get("promote")) and rd.get("challenger") is not None
-        ch_n = _summary_ran(rd.get("challenger_result"),
-                            (b - int(rd.get("saved_rollouts") or 0)) if isinstance(b, int)
-                            else None)
-        cp_n = _summary_ran(rd.get("champion_result"), b)
-        step = {"round": rd.get("index"), "challenger": rd.get("challenger"),
+    for r in state.rounds:
+        rd = r.round
+        promoted = bool(rd.decision and rd.decision.promote) and rd.challenger is not None
+        ch_n = (rd.challenger_result.n_run if rd.challenger_result is not None
+                else (b - rd.saved_rollouts) if isinstance(b, int) else None)
+        cp_n = rd.champion_result.n_run if rd.champion_result is not None else b
+        step = {"round": rd.index, "challenger": rd.challenger,
                 "promoted": promoted,
-                "champion_successes": rd.get("champion_successes"), "champion_n": cp_n,
-                "champion_rate": _rate(rd.get("champion_successes"), cp_n),
-                "challenger_successes": rd.get("challenger_successes"), "challenger_n": ch_n,
-                "challenger_rate": _rate(rd.get("challenger_successes"), ch_n),
-                "partial": bool(rd.get("saved_rollouts"))}
+                "champion_successes": rd.champion_successes, "champion_n": cp_n,
+                "champion_rate": _rate(rd.champion_successes, cp_n),
+                "challenger_successes": rd.challenger_successes, "challenger_n": ch_n,
+                "challenger_rate": _rate(rd.challenger_successes, ch_n),
+                "partial": bool(rd.saved_rollouts)}
         trajectory.append(step)
         if promoted:
             promotions += 1
-            champion, champion_round = rd["challenger"], rd.get("index") or 0
+            champion, champion_round = rd.challenger, rd.index or 0
             final = {"successes": step["challenger_successes"], "n": ch_n,
                      "rate": step["challenger_rate"], "partial": False}
     heldout: list[dict[str, Any]] = []
-    for h in records:
-        if h.get("event") != "heldout":
-            continue
-        ran = _ran(h)
-        heldout.append({"node": h.get("node"), "commit": h.get("commit"),
-                        "successes": h.get("successes"), "n": ran,
-                        "rate": _rate(h.get("successes"), ran),
-                        "train": train_of(h.get("commit"))})
+    for h in state.heldout:
+        heldout.append({"node": h.node, "commit": h.commit,
+                        "successes": h.successes, "n": h.ran,
+                        "rate": _rate(h.successes, h.ran),
+                        "train": train_of(h.commit)})
     final_node = next((h for h in heldout if h["node"] == "final champion"), None)
     base_node = next((h for h in heldout if h["node"] == "baseline"), None)
     if base_node is None and final_node is not None and champion == baseline:
         base_node = final_node  # no promotion: the baseline is the final champion
     nodes: list[float] = [h["rate"] for h in heldout
                           if h["node"] != "baseline" and h["rate"] is not None]
-    rollouts = [r for r in records if r.get("event") == "rollout"]
+    rollouts = state.of(RolloutFinished)
     # the paper's "22 of 30 challengers at or below the champion": rates, so that a round whose
     # evaluations differ in size (extra cases, an early stop) compares like with like
     scored = [st for st in trajectory
@@ -577,7 +549,7 @@ def read_campaign(run_dir: Path) -> dict[str, Any]:
         "b": b,
         "rounds_planned": spec.get("rounds"),
         "rounds": len(trajectory),
-        "finished": any(r.get("event") == "campaign_finished" for r in records),
+        "finished": state.is_finished,
         "baseline": baseline,
         "champion": champion,
         "champion_round": champion_round,
@@ -596,8 +568,8 @@ def read_campaign(run_dir: Path) -> dict[str, Any]:
         "challengers_at_or_below": sum(
             1 for st in scored
             if float(st["challenger_rate"] or 0.0) <= float(st["champion_rate"] or 0.0)),
-        "rollouts_run": sum(1 for r in rollouts if not r.get("cached")),
-        "rollouts_cached": sum(1 for r in rollouts if r.get("cached")),
+        "rollouts_run": sum(1 for r in rollouts if not r.cached),
+        "rollouts_cached": sum(1 for r in rollouts if r.cached),
     }
 
 
