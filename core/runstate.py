@@ -125,7 +125,10 @@ class RunState:
     #: the decided rounds, in journal order (what resume continues from)
     rounds: list[RoundDecided] = field(default_factory=list)
     heldout: list[HeldoutResult] = field(default_factory=list)
+    #: what the run spent: its rollouts' and its proposals' cost (the budget's account)
     spent_usd: float = 0.0
+    #: the rollouts' share of it
+    rollouts_usd: float = 0.0
     _by_type: dict[type, list[Any]] = field(default_factory=dict, repr=False)
 
     # ------------------------------------------------------------------ building
@@ -156,6 +159,7 @@ class RunState:
         elif isinstance(e, RolloutFinished):
             self.evaluation(e.label, create=True).rollouts[e.case] = e
             self.spent_usd += e.cost_usd or 0.0
+            self.rollouts_usd += e.cost_usd or 0.0
         elif isinstance(e, EvaluationFinished):
             ev = self.evaluation(e.label, create=True)
             ev.finished = e
@@ -270,8 +274,15 @@ class RunState:
         return tuple(sorted(out, key=lambda e: e.round))
 
     def rollout_costs(self) -> list[float]:
-        """Each journaled rollout's cost (the budget's estimate of the next one)."""
+        """Each journaled rollout's cost."""
         return [r.cost_usd or 0.0 for r in self.of(RolloutFinished)]
+
+    @property
+    def mean_rollout_usd(self) -> float:
+        """The mean cost of the journaled rollouts (0 before any): the budget's estimate of
+        the next one. Kept as the journal grows, so asking costs nothing."""
+        n = len(self._by_type.get(RolloutFinished, ()))
+        return self.rollouts_usd / n if n else 0.0
 
     @property
     def first_t(self) -> float:

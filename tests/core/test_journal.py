@@ -176,6 +176,7 @@ def test_the_state_follows_every_append(tmp_path: Path) -> None:
     assert st.baseline == C0 and st.b == 2
     assert st.evaluation("train-000000000000").outcomes() == {"lift:0": True, "lift:1": False}
     assert st.has_rollout("train-000000000000", "lift:1") and st.spent_usd == 0.25
+    assert st.mean_rollout_usd == 0.125 and not st.has_rollout("train-000000000000", "lift:2")
     j.close()
     again = Journal(tmp_path / "journal.jsonl").state
     assert again.events == st.events

@@ -76,6 +76,8 @@ def test_replay_of_a_real_campaign(real_run: tuple[Path, Any, Any]) -> None:
     # what resume reads today, from the same journal
     assert st.rejected_log() == camp._rejected_log()
     assert st.spent_usd == pytest.approx(camp.spent_usd())
+    costs = st.rollout_costs()
+    assert st.mean_rollout_usd == pytest.approx(sum(costs) / len(costs))
     for t in (1, 2, 3):
         rs = st.round_states[t]
         assert [g.attempt for g in rs.gates] == [p.attempt for p in rs.proposals]
@@ -216,6 +218,7 @@ def test_an_old_journal_replays_with_defaults(tmp_path: Path) -> None:
     assert ev.outcomes() == {"t:0": True, "t:1": False}  # the re-run replaced the infra error
     assert ev.finished is not None and ev.finished.ran == 2 and ev.planned is None
     assert st.champion == C1 and st.is_finished and st.spent_usd == 0.0
+    assert st.mean_rollout_usd == 0.0 and RunState().mean_rollout_usd == 0.0
     (rnd,) = st.rounds
     assert rnd.round.promoted and rnd.round.saved_rollouts == 0 and rnd.timings == {}
     assert isinstance(rnd.round.to_round(), Round)
