@@ -36,6 +36,7 @@ from pydantic import Field
 MANIFEST = "harness.yaml"
 CHANGE_RE = re.compile(r"\[change: ([^\]=\s]+)=([^\]\s]+)\]")
 SUBJECT_RE = re.compile(r"^mutate: (\S+) (\S+) -> \S+ \[change: ")
+SUBJECT_NEW_RE = re.compile(r"^mutate: (\S+) (\S+) -> (\S+) \[change: ")
 MARKER_FMT = "[{key}]"
 BOLD_BEFORE = re.compile(r"\*\*([^*]+)\*\*[^\[\]*]*$")
 NUMBER = re.compile(r"-?\d+(?:\.\d+)?")
@@ -256,6 +257,12 @@ def _fmt_value(v: Any) -> str:
     return str(v)
 
 
+def _parse_value(text: str) -> Any:
+    """A value as :func:`_fmt_value` wrote it in a commit subject."""
+    v = yaml.safe_load(text)
+    return v if isinstance(v, bool | int | float) else text
+
+
 def _get(d: dict[str, Any], path: list[str]) -> Any:
     cur: Any = d
     for p in path:
@@ -455,6 +462,16 @@ class MutateOptimizer(Optimizer):
             1.0, gt=0.0, le=4.0,
             description="Multiplies every numeric step size of the catalogue (the maximum step "
                         "of a knob is its largest catalogue step times this).")
+        harm_scale: float = Field(
+            1.0, gt=0.0, le=8.0,
+            description="Multiplies the step of a numeric change drawn against the suggested "
+                        "direction (on top of `step_scale`): how large a harmful edit can be.")
+        repairs: bool = Field(
+            True,
+            description="Whether a change may move a knob back the way it came: undo part of "
+                        "a change an ancestor of the champion made (false: what it broke stays "
+                        "broken unless another knob makes up for it; an exact revert of a "
+                        "promoted change is never proposed either way).")
         max_candidates: int = Field(
             200, ge=1, le=10000,
             description="Candidate changes tried before giving up (each is checked against the "
@@ -462,6 +479,7 @@ class MutateOptimizer(Optimizer):
 
     config: Config
     _explored: str | None = None  # the mechanism the last proposal explored, if any
+    _history: dict[str, list[Any]] = {}  # per proposal: replaced in propose, never mutated
 
     # ---- evidence
 
@@ -500,6 +518,7 @@ class MutateOptimizer(Optimizer):
         rng = np.random.default_rng([int(request.seed), int(request.round),
                                      int(request.attempt), int(self.config.seed_offset)])
         avoid = self._rejected_ids(request) | self._reverts(request)
+        self._history = {} if self.config.repairs else self._history_of(request)
         head = _git(wt, "rev-parse", "HEAD")
         if request.repair:
             failed = CHANGE_RE.search(_git(wt, "log", "-1", "--format=%B", head, check=False))
@@ -533,7 +552,7 @@ class MutateOptimizer(Optimizer):
                     change = self._draw(remedies[int(i)], harness_raw, rng)
                     if change is None:
                         break
-                    if change.change_id in avoid:
+                    if change.change_id in avoid or self._undoes(change):
                         continue
                     edits = self._edits(change, wt, prompt_file)
                     if self._blocked(change, request, edits):
@@ -551,7 +570,7 @@ class MutateOptimizer(Optimizer):
             rem = Remedy(knob.key, toward, "no failure mechanism points anywhere new",
                          "unknown: an exploratory change")
             change = self._draw(rem, harness_raw, rng)
-            if change is None or change.change_id in avoid:
+            if change is None or change.change_id in avoid or self._undoes(change):
                 continue
             edits = self._edits(change, wt, prompt_file)
             if self._blocked(change, request, edits):
@@ -587,6 +606,33 @@ class MutateOptimizer(Optimizer):
                 for m in CHANGE_RE.finditer(msg):
                     ids.add(f"{m.group(1)}={m.group(2)}")
         return ids
+
+    def _history_of(self, request: ProposalRequest) -> dict[str, list[Any]]:
+        """Per knob, the values it had along the champion's ancestry (oldest first), from the
+        subjects of the promoted changes."""
+        out: dict[str, list[Any]] = {}
+        log = _git(request.worktree, "log", "--reverse", "--format=%s", request.champion,
+                   check=False)
+        for line in log.splitlines():
+            m = SUBJECT_NEW_RE.match(line)
+            if m:
+                out.setdefault(m.group(1), []).extend([_parse_value(m.group(2)),
+                                                       _parse_value(m.group(3))])
+        return out
+
+    def _undoes(self, change: Change) -> bool:
+        """True when ``change`` moves its knob back toward a value it had before (a repair),
+        with ``repairs: false``."""
+        past = self._history.get(change.key)
+        if not past:
+            return False
+        if change.step is None:
+            return any(_fmt_value(v) == _fmt_value(change.new) for v in past[:-1])
+        try:
+            last_move = float(past[-1]) - float(past[-2])
+        except (TypeError, ValueError):
+            return False
+        return last_move * (float(change.new) - float(change.old)) < 0
 
     def _reverts(self, request: ProposalRequest) -> set[str]:
         """Change ids that would undo a change the champion was promoted with."""
@@ -625,6 +671,8 @@ class MutateOptimizer(Optimizer):
         expected = bool(rng.random() < self.config.expected_direction_prob)
         sign = int(rem.toward) if expected else -int(rem.toward)
         step = float(rng.choice(knob.steps)) * self.config.step_scale
+        if not expected:
+            step *= self.config.harm_scale
         if knob.kind == "int":
             step = float(max(1, round(step)))
             new = int(min(knob.hi, max(knob.lo, int(old) + sign * int(step))))

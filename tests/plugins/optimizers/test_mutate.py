@@ -213,6 +213,77 @@ def test_promoted_changes_are_not_reverted(repo: tuple[Path, str], tmp_path: Pat
     assert "Mechanism: none left to address" in git(wt, "log", "-1", "--format=%B")
 
 
+def test_harm_scale_sizes_only_the_steps_against_the_evidence() -> None:
+    """The same draws with ``harm_scale: 3``: a step that goes the suggested way is unchanged,
+    one against it is three times as large (or stops at the knob's bound)."""
+    import numpy as np
+    from hevo.plugins.optimizers.mutate import _get
+
+    raw = yaml.safe_load((Path(__file__).resolve().parents[3] / "harnesses" / "baseline" /
+                          "harness.yaml").read_text())
+    numeric = [r for rs in MECHANISMS.values() for r in rs
+               if KNOBS[r.key].kind in ("int", "float") and _has(raw, r.key, _get)]
+    assert numeric
+    cfg = {"expected_direction_prob": 0.4}
+    plain = MutateOptimizer(MutateOptimizer.Config(**cfg))
+    harsh = MutateOptimizer(MutateOptimizer.Config(**cfg, harm_scale=3.0))
+    against = along = 0
+    for seed in range(200):
+        rem = numeric[seed % len(numeric)]
+        a = plain._draw(rem, raw, np.random.default_rng(seed))
+        b = harsh._draw(rem, raw, np.random.default_rng(seed))
+        if a is None or b is None:
+            continue
+        knob = KNOBS[rem.key]
+        assert a.expected == b.expected
+        da, db = float(a.new) - float(a.old), float(b.new) - float(b.old)
+        if a.expected:
+            along += 1
+            assert db == pytest.approx(da)
+        else:
+            against += 1
+            at_bound = float(b.new) in (float(knob.lo), float(knob.hi))
+            assert abs(db) == pytest.approx(3 * abs(da), rel=0.35, abs=1.0 if
+                                            knob.kind == "int" else 1e-4) or (
+                at_bound and abs(db) >= abs(da)), (a, b)
+    assert against >= 20 and along >= 20
+
+
+def _has(raw: dict[str, Any], key: str, get: Any) -> bool:
+    try:
+        v = get(raw, key.split("."))
+    except KeyError:
+        return False
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def test_without_repairs_a_knob_never_moves_back(repo: tuple[Path, str], tmp_path: Path) -> None:
+    """``repairs: false``: after a promoted numeric change, no later proposal moves that knob
+    back toward where it was; with the default (the control) some do."""
+    wt, base = repo
+    ev = evidence(tmp_path, {"never_grasped": 7})
+    guided = MutateOptimizer(MutateOptimizer.Config(expected_direction_prob=0.3))
+    for seed in range(20):
+        git(wt, "reset", "-q", "--hard", base)
+        first = guided.propose(request(wt, base, ev, seed=seed)).detail
+        if not isinstance(first["old"], bool) and isinstance(first["old"], int | float):
+            break
+    else:
+        pytest.fail("no numeric first change in 20 seeds")
+    champion = git(wt, "rev-parse", "HEAD")  # promoted
+    moved_back = {True: 0, False: 0}
+    for repairs in (True, False):
+        opt = MutateOptimizer(MutateOptimizer.Config(expected_direction_prob=0.3,
+                                                     repairs=repairs))
+        for seed in range(12):
+            git(wt, "reset", "-q", "--hard", champion)
+            d = opt.propose(request(wt, champion, ev, seed=seed, round=2)).detail
+            moved_back[repairs] += d["key"] == first["key"] and (
+                float(d["new"]) - float(d["old"])) * (float(first["new"]) - float(first["old"])) < 0
+    assert moved_back[False] == 0
+    assert moved_back[True] >= 1, "the control: by default some proposals move the knob back"
+
+
 def test_protected_paths_are_respected(real: HarnessRepo, repo: tuple[Path, str],
                                        tmp_path: Path) -> None:
     wt, champion = repo
