@@ -235,6 +235,11 @@ def _handler(server: ReportServer) -> type[BaseHTTPRequestHandler]:
                 self._route(path)
             except (BrokenPipeError, ConnectionResetError):
                 pass
+            except HevoError as e:  # a journal this hevo cannot read: the page says why
+                from .redact import redact
+
+                self._send(HTTPStatus.INTERNAL_SERVER_ERROR, (redact(str(e)) + "\n").encode(),
+                           "text/plain; charset=utf-8")
 
         def _route(self, path: str) -> None:
             if path in ("/", "/index.html"):

@@ -232,6 +232,26 @@ def test_serve_writes_nothing(served: tuple[ReportServer, Path]) -> None:
     assert json.loads(get(srv.url + "api/version")[1])["version"] != v1
 
 
+def test_a_journal_it_cannot_read_is_an_error_that_names_it(tmp_path: Path) -> None:
+    """An unknown event in a journal is answered with the reader's error, not a dropped
+    connection."""
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "spec.json").write_text(json.dumps({"name": "x"}))
+    recs = [{"seq": 0, "t": 1.0, "event": "campaign_started", "baseline": "0" * 40},
+            {"seq": 1, "t": 2.0, "event": "note", "text": "a newer hevo's event"}]
+    (run / "journal.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    srv = ReportServer([run], port=0).start()
+    try:
+        for path in ("api/state", ""):
+            code, body, ctype = get(srv.url + path)
+            assert code == 500 and ctype.startswith("text/plain")
+            assert b"journal.jsonl:2: unknown event 'note'" in body
+        assert get(srv.url + "api/version")[0] == 200
+    finally:
+        srv.close()
+
+
 def test_serve_cli_errors(tmp_path: Path) -> None:
     exe = str(Path(sys.executable).with_name("hevo"))
     res = subprocess.run([exe, "serve", str(tmp_path)], capture_output=True, text=True,
