@@ -7,7 +7,6 @@ its own record, so running the same spec again continues exactly where the last 
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import fcntl
 import json
 import shutil
@@ -15,30 +14,20 @@ import time
 from collections import defaultdict
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Protocol
 
-from . import records
-from .contracts import (
-    Executor,
-    Optimizer,
-    ProposalRequest,
-    RolloutJob,
-    RolloutOutcome,
-    Selector,
-    TaskAgent,
-)
+from . import evaluation
+from .contracts import Executor, Optimizer, ProposalRequest, Selector, TaskAgent
 from .errors import BudgetExceeded, HarnessError, ResumeError
+from .evaluation import Evaluator, JournalBudget, RolloutCache, RolloutSettings
 from .evidence import build_evidence
 from .gate import check as gate_check
 from .harness import HarnessRepo, Workspace, init_harness, remove_tree
 from .journal import Journal, atomic_write
 from .models import (
-    Case,
     CaseSet,
     Decision,
     Evaluation,
-    ExitReason,
     GateResult,
     RejectedEntry,
     Rollout,
@@ -48,14 +37,12 @@ from .models import (
 )
 from .plugins import Registry, registry
 from .redact import Redactor
-from .seeding import rollout_seed, stable_seed
+from .seeding import stable_seed
 from .selection import (
     BlockRequest,
     BlockResult,
     ExtraCases,
     InfraFailure,
-    evaluation_record,
-    infra_rollouts,
     run_decision,
     selector_context,
 )
@@ -66,24 +53,14 @@ from .spec import CampaignSpec, dump_resolved
 MUTABLE_FIELDS = ("nodes", "budget_usd", "prices", "heldout_baseline", "executor")
 
 
-class Reporter(Protocol):
-    def evaluation_started(self, label: str, total: int, done: int) -> None: ...
-    def rollout_finished(self, label: str, rollout: Rollout) -> None: ...
-    def evaluation_finished(self, label: str, evaluation: Evaluation) -> None: ...
+class Reporter(evaluation.Reporter, Protocol):
+    """What a campaign tells its reporter: the evaluations' news and its own."""
+
     def round_finished(self, rnd: Round) -> None: ...
     def message(self, text: str) -> None: ...
 
 
-class NullReporter:
-    def evaluation_started(self, label: str, total: int, done: int) -> None:
-        pass
-
-    def rollout_finished(self, label: str, rollout: Rollout) -> None:
-        pass
-
-    def evaluation_finished(self, label: str, evaluation: Evaluation) -> None:
-        pass
-
+class NullReporter(evaluation.NullReporter):
     def round_finished(self, rnd: Round) -> None:
         pass
 
@@ -116,10 +93,7 @@ class Campaign:
         self.dir = spec.results_dir
         self.train: CaseSet = spec.train_set()
         self.heldout: CaseSet | None = spec.heldout_set()
-        self._evals: dict[str, Evaluation] = {}
-        self._stop_reason: str | None = None
         self._timing: defaultdict[str, float] = defaultdict(float)
-        self._trees: dict[str, str] = {}
         self._extras: ExtraCases | None = None
 
     # ------------------------------------------------------------------ setup
@@ -162,9 +136,6 @@ class Campaign:
             yield
 
     # ------------------------------------------------------------------ plugins
-    def _components(self) -> dict[str, dict[str, Any]]:
-        return {k: self.spec.section(k) for k in ("simulator", "interface", "agent")}
-
     def _build(self) -> None:
         # every plugin's own modules, the worker-side kinds included, before anything runs
         self.reg.check_spec_requirements(self.spec.plugin_sections())
@@ -181,203 +152,39 @@ class Campaign:
             plugin.preflight()
 
     # ------------------------------------------------------------------ evaluation
-    def _export(self, sha: str) -> Path:
-        """The commit's tree, exported read-only under ``trees/<tree>``: what rollouts run, by
-        tree hash, never a worktree the optimizer could still change."""
-        from .harness import export_tree
-
-        exported = export_tree(self.repo, sha, self.dir / "trees", self.spec.gate)
-        self._trees[sha] = exported.tree
-        return exported.path
-
-    def _record(self, label: str, c: Case) -> Path:
-        return records.record_path(self.dir, label, c)
-
-    def _run_cases(self, sha: str, label: str, cases: Sequence[Case]
-                   ) -> tuple[dict[str, Rollout], StopReason | None]:
-        """The rollouts of ``cases`` under ``sha``: records of this campaign are loaded, cache
-        hits stored, the rest run through the executor. A record that ended in
-        ``infra_error`` is no outcome: it runs again. Returns what finished and, when the
-        budget stopped it, ``"budget"``."""
-        tree = self._tree(sha)
-        done: dict[str, Rollout] = {}
-        for c in cases:
-            r = records.load_record(self._record(label, c), campaign=self.spec.name, label=label,
-                                    case=c, tree=tree, commit=sha)
-            if r is not None and r.exit_reason != ExitReason.infra_error:
-                done[c.key] = r
-        logged = {(e["label"], e["case"]) for e in self.journal.events("rollout")}
-        for k, r in done.items():  # records written just before a crash
-            if (label, k) not in logged:
-                self._log_rollout(label, r)
-        todo = [c for c in cases if c.key not in done]
-        if not todo:
-            return done, None
-        tree_dir = self._export(sha)
-        todo = self._from_cache(sha, tree_dir, label, todo, done)
-        if not todo:
-            return done, None
-        if self._over_budget():
-            return done, "budget"
-        jobs = [self._job(c, sha, tree_dir, label) for c in todo]
-
-        def on_done(job: RolloutJob, outcome: RolloutOutcome) -> None:
-            r = records.store_outcome(self.dir, job, outcome)
-            done[r.case.key] = r
-            self._log_rollout(label, r)
-            self._store_cache(r)
-            self.reporter.rollout_finished(label, r)
-            self.reg.notify("hevo_rollout_finished", run_dir=str(self.dir), label=label,
-                            rollout=r)
-
-        t_exec = time.monotonic()
-        self.executor.run(jobs, on_done, should_drain=self._over_budget)
-        self._timing["rollouts_s"] += time.monotonic() - t_exec
-        if self._stop_reason:
-            return done, "budget"
-        return done, None
+    def _evaluator(self) -> Evaluator:
+        """The campaign's evaluation engine: records under the run directory, its journal, the
+        rollout cache (a deterministic agent only), the budget and the observer hooks."""
+        spec = self.spec
+        settings = RolloutSettings.of(spec)
+        cache = (RolloutCache(spec.cache.dir or (self.dir / "cache"), settings)
+                 if spec.cache.enabled and self.agent_probe.deterministic else None)
+        return Evaluator(
+            repo=self.repo, settings=settings, run_dir=self.dir, runner=self.executor,
+            trees_root=self.dir / "trees", gate=spec.gate, journal=self.journal, cache=cache,
+            budget=JournalBudget(self.journal, spec.budget_usd), reporter=self.reporter,
+            hooks=self.reg, cost=lambda _req, r: spec.cost(r.usage, "agent"))
 
     def evaluate(self, sha: str, cases: CaseSet, label: str) -> Evaluation:
-        """Run every case of ``cases`` under harness ``sha`` (the champion's evaluation, the
-        held-out ones); finished rollouts are loaded, never re-run. Rollouts that ended in an
-        infrastructure error after their retries stop the campaign (:class:`InfraFailure`):
-        they are no evidence about the harness."""
-        if label in self._evals:
-            return self._evals[label]
-        finished = self.journal_last("evaluation_finished", label=label)
-        if not self.journal_has("evaluation_started", label=label):
-            self.journal.append("evaluation_started", label=label, commit=sha,
-                                case_set=cases.name, n=len(cases))
-        self.reporter.evaluation_started(label, len(cases), 0)
-        done, stop = self._run_cases(sha, label, cases.cases)
-        if stop == "budget":
-            raise BudgetExceeded(self._stop_reason or "budget reached")
-        ev = Evaluation(harness_commit=sha, case_set=cases.name, planned=tuple(cases.cases),
-                        rollouts=tuple(done[c.key] for c in cases.cases if c.key in done))
-        missing = len(cases) - len(done)
-        if missing:
-            raise HarnessError(f"evaluation {label} is missing {missing} rollout(s) that the "
-                               "executor did not return; run again to retry them")
-        bad = infra_rollouts(ev.rollouts)
-        if bad:
-            raise InfraFailure(
-                f"{len(bad)} rollout(s) of {label} ended in an infrastructure error after their "
-                f"retries (first: {bad[0].case.key}: {(bad[0].error or '').splitlines()[0:1]}); "
-                "they are no evidence about the harness. Fix the cause and run the same spec "
-                "again: those rollouts run again and the campaign resumes", bad)
-        if finished is None:
-            self.journal.append("evaluation_finished", label=label, commit=sha,
-                                case_set=cases.name, **evaluation_record(ev),
-                                usage=ev.usage.model_dump())
-        self._evals[label] = ev
-        self.reporter.evaluation_finished(label, ev)
-        self.reg.notify("hevo_evaluation_finished", run_dir=str(self.dir), label=label,
-                        evaluation=ev)
-        return ev
-
-    # ------------------------------------------------------------------ rollout cache
-    def _cache_dir(self) -> Path:
-        return self.spec.cache.dir or (self.dir / "cache")
-
-    def _cache_key(self, sha: str, case: Case) -> str | None:
-        if not self.spec.cache.enabled or not self.agent_probe.deterministic:
-            return None
-        return records.cache_key(tree=self._tree(sha), case=case,
-                                 components=self._components(),
-                                 time_limit_s=self.spec.rollout.time_limit_s,
-                                 max_turns=self.spec.rollout.max_turns,
-                                 max_frames=self.spec.rollout.max_frames)
-
-    def _from_cache(self, sha: str, tree_dir: Path, label: str, todo: list[Case],
-                    done: dict[str, Rollout]) -> list[Case]:
-        left = []
-        for c in todo:
-            key = self._cache_key(sha, c)
-            hit = (records.load_cached(self._cache_dir(), key, tree=self._tree(sha), case=c)
-                   if key else None)
-            if hit is None:
-                left.append(c)
-                continue
-            # the entry is this tree's rollout of this case (load_cached checked); it is
-            # recorded under this campaign's commit of the same tree
-            hit = dataclasses.replace(hit, rollout=hit.rollout.model_copy(
-                update={"harness_commit": sha}))
-            r = records.store_outcome(self.dir, self._job(c, sha, tree_dir, label), hit,
-                                      cache_key=key)
-            done[c.key] = r
-            self._log_rollout(label, r)
-            self.reporter.rollout_finished(label, r)
-        return left
-
-    def _store_cache(self, r: Rollout) -> None:
-        key = self._cache_key(r.harness_commit, r.case)
-        if key is not None:
-            records.store_cached(self._cache_dir(), key, self.dir, r)
-
-    def _log_rollout(self, label: str, r: Rollout) -> None:
-        self.journal.append("rollout", label=label, case=r.case.key, success=r.success,
-                            exit_reason=r.exit_reason.value, attempts=r.attempts,
-                            cached=r.cached, cache_key=r.cache_key,
-                            wall_s=r.wall_s, cost_usd=round(self.spec.cost(r.usage, "agent"), 6),
-                            tokens=r.usage.total_tokens)
-
-    def _job(self, c: Case, sha: str, tree_dir: Path, label: str) -> RolloutJob:
-        return RolloutJob(
-            case=c, harness_commit=sha, harness_dir=str(tree_dir), run_dir=str(self.dir),
-            record_path=str(self._record(label, c)), components=self._components(),
-            time_limit_s=self.spec.rollout.time_limit_s, max_turns=self.spec.rollout.max_turns,
-            seed=rollout_seed(self.spec.seed, label.split("-")[0], self._tree(sha), c),
-            label=label,
-            max_frames=self.spec.rollout.max_frames, retries=self.spec.rollout.retries,
-            tree=self._tree(sha), campaign=self.spec.name,
-            sandbox=self.spec.sandbox.model_dump(mode="json"),
-        )
-
-    def _tree(self, sha: str) -> str:
-        """Agent noise is seeded by the harness's content, not its commit id, so the same
-        harness on the same case draws the same noise in any campaign."""
-        tree = self._trees.get(sha)
-        if tree is None:
-            tree = self._trees[sha] = self.repo.tree(sha)
-        return tree
+        """Run every case of ``cases`` under harness ``sha`` (see :meth:`Evaluator.evaluate`)."""
+        return self.engine.evaluate(sha, cases, label)
 
     def journal_last(self, event: str, **match: Any) -> dict[str, Any] | None:
-        return next((r for r in reversed(self.journal.events(event))
-                     if all(r.get(k) == v for k, v in match.items())), None)
+        return evaluation.journal_last(self.journal, event, **match)
 
     def journal_has(self, event: str, **match: Any) -> bool:
-        return any(all(r.get(k) == v for k, v in match.items()) for r in self.journal.events(event))
+        return evaluation.journal_has(self.journal, event, **match)
 
     # ------------------------------------------------------------------ budget
     def spent_usd(self) -> float:
-        total = sum(float(r.get("cost_usd", 0.0)) for r in self.journal.events("rollout"))
-        total += sum(float(r.get("cost_usd", 0.0)) for r in self.journal.events("proposal"))
-        return total
-
-    def _over_budget(self) -> bool:
-        """True when the next rollout would take spending past the budget (estimated by the
-        mean cost of the rollouts so far)."""
-        b = self.spec.budget_usd
-        if b is None:
-            return False
-        costs = [float(r.get("cost_usd", 0.0)) for r in self.journal.events("rollout")]
-        spent = self.spent_usd()
-        nxt = sum(costs) / len(costs) if costs else 0.0
-        if spent + nxt > b:
-            self._stop_reason = (f"budget of ${b:.2f} would be exceeded (spent ${spent:.4f}, next "
-                                 f"rollout about ${nxt:.4f}); run again with a larger budget_usd "
-                                 "to resume")
-        return self._stop_reason is not None
-
-    def _check_budget(self) -> None:
-        if self._over_budget():
-            raise BudgetExceeded(self._stop_reason or "budget reached")
+        return JournalBudget(self.journal, self.spec.budget_usd).spent()
 
     # ------------------------------------------------------------------ the loop
     def run(self) -> CampaignResult:
         with self._lock():
             self._prepare()
             self._build()
+            self.engine = self._evaluator()
             try:
                 return self._run()
             except BudgetExceeded as e:
@@ -457,6 +264,7 @@ class Campaign:
         spec = self.spec
         self._timing.clear()
         t_round = time.monotonic()
+        self._runner_s0 = self.engine.runner_s
         rdir = self.dir / "rounds" / f"r{t:03d}"
         evidence_dir = rdir / "evidence"
         if not (evidence_dir / "manifest.json").exists():
@@ -558,17 +366,15 @@ class Campaign:
 
         self.repo.set_ref(self.repo.ref("challenger", f"r{t:03d}"), challenger)
         ch_label = self._label(challenger, "train")
-        if not self.journal_has("evaluation_started", label=ch_label):
-            self.journal.append("evaluation_started", label=ch_label, commit=challenger,
-                                case_set=self.train.name, n=len(self.train))
-        self.reporter.evaluation_started(ch_label, len(self.train), 0)
+        self.engine.started(ch_label, challenger, self.train)
         champ_label = self._label(champion, "train")
 
         def run_block(requests: Sequence[BlockRequest]) -> BlockResult:
             got: dict[str, list[Rollout]] = {}
             stop: StopReason | None = None
-            for req in requests:
-                rs, st = self._run_cases(req.commit, req.label, req.cases)
+            for req in requests:  # extra cases too are training cases
+                rs, st = self.engine.run_cases(req.commit, req.label, req.cases,
+                                               self.train.name)
                 got[req.label] = list(rs.values())
                 stop = stop or st
             return BlockResult(rollouts=got, stop=stop)
@@ -585,19 +391,12 @@ class Campaign:
             extra=self._extra_cases() if spec.extra_cases else None)
         if outcome.decision is None:
             if outcome.stop == "budget":
-                raise BudgetExceeded(self._stop_reason or "budget reached")
+                raise BudgetExceeded(self.engine.stop_reason or "budget reached")
             raise HarnessError(f"round {t}: the challenger's evaluation stopped "
                                f"({outcome.stop}); run again to resume it")
         ch_eval = outcome.challenger
         decision = outcome.decision
-        if not self.journal_has("evaluation_finished", label=ch_label):
-            self.journal.append("evaluation_finished", label=ch_label, commit=challenger,
-                                case_set=self.train.name, **evaluation_record(ch_eval),
-                                usage=ch_eval.usage.model_dump())
-        self._evals[ch_label] = ch_eval
-        self.reporter.evaluation_finished(ch_label, ch_eval)
-        self.reg.notify("hevo_evaluation_finished", run_dir=str(self.dir), label=ch_label,
-                        evaluation=ch_eval)
+        self.engine.completed(ch_label, ch_eval)
         saved = outcome.saved
         if not decision.promote:
             self.repo.set_ref(self.repo.ref("rejected", f"r{t:03d}"), challenger)
@@ -639,6 +438,9 @@ class Campaign:
         """Where the round's wall time went; ``control_s`` is hevo's own share (everything but
         rollouts, the optimizer and the harness's tests in the gate)."""
         total = time.monotonic() - t_round
+        ran = self.engine.runner_s - self._runner_s0
+        if ran:  # the executor ran in this round
+            self._timing["rollouts_s"] += ran
         out = {k: round(v, 4) for k, v in self._timing.items()}
         out["total_s"] = round(total, 4)
         out["control_s"] = round(total - self._timing["rollouts_s"] - self._timing["propose_s"]

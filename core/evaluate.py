@@ -23,8 +23,16 @@ from typing import Any
 
 import yaml
 
-from .contracts import Executor, RolloutJob
+from .contracts import Executor
 from .errors import HarnessError, HevoError, SpecError, unknown_name
+from .evaluation import (
+    Evaluator,
+    NullReporter,
+    Request,
+    RolloutSettings,
+    SpendBudget,
+)
+from .harness import HarnessRepo
 from .models import Case, CaseSet, Evaluation, Rollout, Usage
 from .plugins import KIND_LABEL, Registry, registry
 from .redact import redact_json
@@ -208,6 +216,17 @@ def _slug(text: str) -> str:
 # --------------------------------------------------------------------------- the grid
 
 
+class _GridReporter(NullReporter):
+    """The engine's reporter over the caller's, which may have ``rollout_finished`` only."""
+
+    def __init__(self, reporter: Any) -> None:
+        self._rollout_finished = getattr(reporter, "rollout_finished", None)
+
+    def rollout_finished(self, label: str, rollout: Rollout) -> None:
+        if self._rollout_finished is not None:
+            self._rollout_finished(label, rollout)
+
+
 def evaluate_grid(spec_path: Path, harness_refs: Sequence[str] | None = None,
                   agents: Sequence[AgentChoice | str] | None = None, cases: str = "heldout",
                   out_dir: Path | None = None, reporter: Any = None,
@@ -227,9 +246,6 @@ def evaluate_grid(spec_path: Path, harness_refs: Sequence[str] | None = None,
         reporter: optional object with ``message(str)`` and ``rollout_finished(label, r)``.
         labels: row labels for the harnesses (default: the refs as given).
     """
-    from .harness import HarnessRepo
-    from .seeding import rollout_seed
-
     reg = reg or registry()
     spec = load_spec(spec_path, registry=reg)
     base_agent = spec.section("agent")
@@ -254,20 +270,12 @@ def evaluate_grid(spec_path: Path, harness_refs: Sequence[str] | None = None,
     out.mkdir(parents=True, exist_ok=True)
     say = getattr(reporter, "message", None)
 
-    # ---- jobs: every (harness, agent, case) without a finished record
-    from . import records
-    from .harness import export_tree
-
-    trees: dict[str, Path] = {}
-    tree_of: dict[str, str] = {}
-    jobs: list[RolloutJob] = []
-    cell_dirs: dict[tuple[str, str], Path] = {}
-    cell_of_job: dict[str, tuple[str, str]] = {}
-    done: dict[tuple[str, str], dict[str, Rollout]] = {}
+    # ---- one request per cell (harness, agent); the engine runs what has no finished record
     comps = {k: spec.section(k) for k in ("simulator", "interface")}
+    cell_dirs: dict[tuple[str, str], Path] = {}
+    requests: list[Request] = []
+    models: dict[str, str | None] = {}
     for hlabel, sha in harnesses:
-        if sha not in tree_of:
-            tree_of[sha] = repo.tree(sha)
         for a in choices:
             key = hashlib.sha256(json.dumps([sha, a.section, comps, spec.rollout.model_dump()],
                                             sort_keys=True, default=str).encode()).hexdigest()
@@ -278,74 +286,45 @@ def evaluate_grid(spec_path: Path, harness_refs: Sequence[str] | None = None,
                 {"harness": hlabel, "commit": sha, "agent": a.label, "section": a.section,
                  "case_set": caseset.name}), indent=1, default=str))
             label = f"{hlabel}/{a.label}"
-            got: dict[str, Rollout] = {}
-            for c in caseset.cases:
-                r = records.load_record(cdir / f"{c.slug}.json", campaign=spec.name, label=label,
-                                        case=c, tree=tree_of[sha], commit=sha)
-                if r is not None:
-                    got[c.key] = r
-            done[(hlabel, a.label)] = got
-            todo = [c for c in caseset.cases if c.key not in got]
-            if todo and sha not in trees:
-                trees[sha] = export_tree(repo, sha, out / "trees", spec.gate).path
-            for c in todo:
-                record = cdir / f"{c.slug}.json"
-                cell_of_job[str(record)] = (hlabel, a.label)
-                jobs.append(RolloutJob(
-                    case=c, harness_commit=sha, harness_dir=str(trees[sha]),
-                    run_dir=str(out), record_path=str(record),
-                    components={**comps, "agent": a.section},
-                    time_limit_s=spec.rollout.time_limit_s, max_turns=spec.rollout.max_turns,
-                    # the campaign's seeding rule: the same harness, agent and case draw the same
-                    # noise under `hevo run` and `hevo eval`
-                    seed=rollout_seed(spec.seed, caseset.name, tree_of[sha], c),
-                    label=label, max_frames=spec.rollout.max_frames,
-                    retries=spec.rollout.retries, tree=tree_of[sha], campaign=spec.name,
-                    sandbox=spec.sandbox.model_dump(mode="json")))
-    reused = sum(len(v) for v in done.values())
-    if say:
-        say(f"hevo eval: {len(harnesses)} harness(es) x {len(choices)} agent(s) on "
-            f"{len(caseset)} {caseset.name} cases: {len(jobs)} rollouts to run, {reused} reused")
+            models[label] = a.model
+            # the campaign's seeding rule (the engine's): the same harness, agent and case draw
+            # the same noise under `hevo run` and `hevo eval`
+            requests.append(Request(commit=sha, label=label, cases=caseset.cases,
+                                    case_set=caseset.name, agent=a.section, record_dir=cdir))
 
-    # ---- run
-    stopped: str | None = None
-    spent = [0.0]
-    models = {a.label: a.model for a in choices}
-
-    def on_done(job: RolloutJob, outcome: Any) -> None:
-        key = cell_of_job[job.record_path]  # the job says which cell; nothing is guessed
-        r = records.store_outcome(out, job, outcome)
-        done[key][r.case.key] = r
-        spent[0] += _price_cost(spec, r.usage, models.get(key[1]))
-        rl = getattr(reporter, "rollout_finished", None)
-        if rl:
-            rl(f"{key[0]}/{key[1]}", r)
-
-    def over_budget() -> bool:
-        nonlocal stopped
-        b = spec.budget_usd
-        if b is not None and spent[0] >= b:
-            stopped = (f"budget of ${b:.2f} reached (spent ${spent[0]:.4f} on this eval); run "
-                       "again with a larger budget_usd to resume")
-        return stopped is not None
-
-    t0 = time.monotonic()
-    if jobs:
+    def make_executor() -> Executor:
         from .sandbox import check_available
 
         check_available(spec.sandbox.mode)
-        executor: Executor = reg.build("executor", spec.section("executor"))
-        try:
-            executor.run(jobs, on_done, should_drain=over_budget)
-        finally:
-            executor.close()
+        return reg.build("executor", spec.section("executor"))
+
+    def planned(to_run: int, reused: int) -> None:
+        if say:
+            say(f"hevo eval: {len(harnesses)} harness(es) x {len(choices)} agent(s) on "
+                f"{len(caseset)} {caseset.name} cases: {to_run} rollouts to run, {reused} "
+                "reused")
+
+    budget = SpendBudget(spec.budget_usd)
+    engine = Evaluator(
+        repo=repo, settings=RolloutSettings.of(spec), run_dir=out, make_runner=make_executor,
+        trees_root=out / "trees", gate=spec.gate, budget=budget,
+        reporter=_GridReporter(reporter),
+        cost=lambda req, r: _price_cost(spec, r.usage, models[req.label]),
+        # a cell shows what its rollouts ended in, an infrastructure error included
+        rerun_infra=False)
+    t0 = time.monotonic()
+    try:
+        got, _ = engine.run(requests, on_plan=planned)
+    finally:
+        engine.close()
+    stopped = budget.reason
 
     # ---- the grid
     cells: list[Cell] = []
     for hlabel, sha in harnesses:
         for a in choices:
-            rs = [done[(hlabel, a.label)][c.key] for c in caseset.cases
-                  if c.key in done[(hlabel, a.label)]]
+            cell = got[f"{hlabel}/{a.label}"]
+            rs = [cell[c.key] for c in caseset.cases if c.key in cell]
             ev = Evaluation(harness_commit=sha, case_set=caseset.name, rollouts=tuple(rs))
             usage = ev.usage
             cells.append(Cell(

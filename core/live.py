@@ -182,5 +182,3 @@ def live_session(on_view: Callable[[LiveView], None], d: Path | None = None
 
             shutil.rmtree(path, ignore_errors=True)
 
-
-# --------------------------------------------------------------------------- hevo try

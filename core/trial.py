@@ -12,8 +12,15 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from .live import LiveView, set_context, subscribe
+from .errors import HevoError, SpecError, unknown_name
+from .evaluation import Evaluator, InProcess, Request, RolloutSettings
+from .harness import HarnessRepo, init_harness
+from .live import LiveView, subscribe
 from .models import Case, Rollout
+from .plugins import registry
+from .rollout import RolloutWorld
+from .sandbox import check_available
+from .spec import load_spec
 
 
 def try_out_dir(results_dir: Path, case: Case) -> Path:
@@ -44,16 +51,9 @@ def try_case(spec_path: Path, case: str | Case, harness_ref: str | None = None,
         The rollout (also written to ``out_dir/rollouts/try/<case>.json``, frames beside it;
         the exported harness under ``out_dir/trees/``).
     """
-    from .errors import HevoError, SpecError
-    from .harness import init_harness
-    from .models import Case as CaseModel
-    from .plugins import registry
-    from .rollout import RolloutWorld, run_rollout
-    from .spec import load_spec
-
     spec = load_spec(Path(spec_path))
     try:
-        c = case if isinstance(case, CaseModel) else CaseModel.parse(case)
+        c = case if isinstance(case, Case) else Case.parse(case)
     except ValueError as e:
         raise HevoError(f"--case: {e}") from None
     reg = registry()
@@ -62,17 +62,10 @@ def try_case(spec_path: Path, case: str | Case, harness_ref: str | None = None,
     sim_sec.pop("type")
     tasks = simcls.task_names(simcls.Config(**sim_sec))
     if c.task not in tasks:
-        from .errors import unknown_name
-
         raise SpecError([f"--case: {unknown_name('task', c.task, tasks)}"], str(spec_path))
 
     out = (Path(out_dir) if out_dir is not None else try_out_dir(spec.results_dir, c)).resolve()
     out.mkdir(parents=True, exist_ok=True)
-    from . import records
-    from .contracts import RolloutJob
-    from .harness import HarnessRepo, export_tree
-    from .seeding import rollout_seed
-
     if harness_ref is not None and Path(harness_ref).is_dir():
         # a plain folder becomes a one-commit repository first, so it is checked and exported
         # exactly as a commit is
@@ -81,7 +74,7 @@ def try_case(spec_path: Path, case: str | Case, harness_ref: str | None = None,
         if frepo.exists():
             shutil.rmtree(frepo)
         sha = init_harness(frepo, str(folder))
-        exported = export_tree(HarnessRepo(frepo, spec.name), sha, out / "trees", spec.gate)
+        hrepo = HarnessRepo(frepo, spec.name)
     else:
         repo = spec.harness.repo
         if not repo.exists():
@@ -96,33 +89,25 @@ def try_case(spec_path: Path, case: str | Case, harness_ref: str | None = None,
             raise HevoError(f"harness ref {ref!r} is not a commit in {repo}; fix: name a branch, "
                             "tag or commit of the harness repository, or a harness folder")
         sha = found
-        exported = export_tree(hrepo, sha, out / "trees", spec.gate)
-    harness_dir = exported.path
 
-    components = {k: spec.section(k) for k in ("simulator", "interface", "agent")}
     heldout = spec.heldout_set()
     case_set = heldout if heldout is not None and c in heldout.cases else spec.train_set()
-    job = RolloutJob(
-        case=c, harness_commit=sha, harness_dir=str(harness_dir), run_dir=str(out),
-        record_path=str(records.record_path(out, "try", c)), components=components,
-        time_limit_s=spec.rollout.time_limit_s, max_turns=spec.rollout.max_turns,
-        seed=rollout_seed(spec.seed, case_set.name, exported.tree, c), label="try",
-        max_frames=max_frames, retries=0, tree=exported.tree, campaign=spec.name,
-        sandbox=spec.sandbox.model_dump(mode="json"),
-    )
-    from .sandbox import check_available
-
     check_available(spec.sandbox.mode)
     unsubscribe = subscribe(on_view) if on_view is not None else None
     world = RolloutWorld()
+    # the engine's job (the exported tree, the one seeding rule, the spec's sandbox), run in
+    # this process's scene worker; a try never reuses an earlier record
+    engine = Evaluator(repo=hrepo, settings=RolloutSettings.of(spec).replace(
+        max_frames=max_frames, retries=0), run_dir=out, runner=InProcess(world),
+        trees_root=out / "trees", gate=spec.gate, resume=False)
     try:
-        set_context(case=c.key, label="try")
-        rollout = records.store_outcome(out, job, run_rollout(job, world))
+        got, _ = engine.run([Request(commit=sha, label="try", cases=(c,),
+                                     case_set=case_set.name)])
+        rollout = got["try"][c.key]
         if hold is not None:
             hold()
         return rollout
     finally:
         world.close()
-        set_context()
         if unsubscribe is not None:
             unsubscribe()
