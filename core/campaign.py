@@ -19,7 +19,7 @@ from typing import Any, Protocol
 from . import evaluation
 from .contracts import Executor, Optimizer, ProposalRequest, Selector, TaskAgent
 from .errors import BudgetExceeded, HarnessError, ResumeError
-from .evaluation import Evaluator, JournalBudget, RolloutCache, RolloutSettings
+from .evaluation import Evaluator, JournalBudget, RolloutCache, RolloutSettings, SpecPlugins
 from .evidence import build_evidence
 from .gate import check as gate_check
 from .harness import HarnessRepo, Workspace, init_harness, remove_tree
@@ -139,11 +139,13 @@ class Campaign:
     def _build(self) -> None:
         # every plugin's own modules, the worker-side kinds included, before anything runs
         self.reg.check_spec_requirements(self.spec.plugin_sections())
-        self.optimizer: Optimizer = self.reg.build("optimizer", self.spec.section("optimizer"))
-        self.selector: Selector = self.reg.build("selector", self.spec.section("selector"))
-        self.executor: Executor = self.reg.build("executor", self.spec.section("executor"))
+        # each section validated once, built from its typed config
+        self.plugins = SpecPlugins.of(self.spec, self.reg)
+        self.optimizer: Optimizer = self.plugins.optimizer.build()
+        self.selector: Selector = self.plugins.selector.build()
+        self.executor: Executor = self.plugins.executor.build()
         # the driver's own instance, for its preflight and `deterministic`: it never runs
-        self.agent_probe: TaskAgent = self.reg.build("agent", self.spec.section("agent"))
+        self.agent_probe: TaskAgent = self.plugins.agent.build()
         from .sandbox import check_available
 
         # untrusted code never runs unsandboxed unless the spec says `sandbox: {mode: off}`
@@ -420,7 +422,7 @@ class Campaign:
     def _block_size(self) -> int:
         """Cases a decision runs between two looks when the selector has no preference: as many
         as the executor runs at once (from the spec, so the blocks never depend on the load)."""
-        cfg = self.executor.config
+        cfg = self.plugins.executor.config
         for name in ("workers", "max_concurrent", "worlds"):
             v = getattr(cfg, name, None)
             if isinstance(v, int) and v > 0:

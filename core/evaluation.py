@@ -23,11 +23,23 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Generic, Protocol, TypeVar
 
 from . import records
-from .contracts import RolloutJob, RolloutOutcome
-from .errors import BudgetExceeded, HarnessError
+from .contracts import (
+    PLUGIN_KINDS,
+    Executor,
+    Interface,
+    Optimizer,
+    Plugin,
+    PluginConfig,
+    RolloutJob,
+    RolloutOutcome,
+    Selector,
+    Simulator,
+    TaskAgent,
+)
+from .errors import BudgetExceeded, HarnessError, PluginError
 from .harness import HarnessRepo, export_tree
 from .journal import Journal
 from .models import Case, CaseSet, Evaluation, ExitReason, Rollout, StopReason
@@ -93,6 +105,59 @@ class InProcess:
             on_done(job, outcome)
             out.append(outcome)
         return out
+
+
+# --------------------------------------------------------------------------- plugins
+
+P = TypeVar("P", bound=Plugin)
+
+
+@dataclass(frozen=True)
+class PluginChoice(Generic[P]):
+    """One plugin section, validated once: the class, its typed ``config`` (what the driver
+    builds from and reads) and the ``section`` as written (what jobs carry to workers: JSON,
+    so a job crosses process and machine boundaries; a worker validates it once per process
+    when it builds the plugin, see ``rollout.RolloutWorld``)."""
+
+    plugin: type[P]
+    config: PluginConfig
+    section: dict[str, Any]
+
+    @classmethod
+    def of(cls, reg: Registry, kind: str, section: Mapping[str, Any]) -> PluginChoice[Any]:
+        """Validate ``section`` (``{"type": name, **config}``) for a plugin of ``kind``
+        (annotate the result with the kind's class: ``PluginChoice[Simulator]``).
+
+        Raises:
+            PluginError: no such plugin of that kind.
+            pydantic.ValidationError: the config does not fit the plugin's ``Config``.
+        """
+        sec = dict(section)
+        found = reg.get(kind, str(sec.pop("type")))
+        base = PLUGIN_KINDS[kind]
+        if not issubclass(found, base):  # registration checked the class; this keeps mypy honest
+            raise PluginError(f"{found.__qualname__} is not a {base.__name__}")
+        return PluginChoice[Any](plugin=found, config=found.Config(**sec), section=dict(section))
+
+    def build(self) -> P:
+        return self.plugin(self.config)
+
+
+@dataclass(frozen=True)
+class SpecPlugins:
+    """The six plugin sections of a spec as typed :class:`PluginChoice` objects, validated once
+    per command (``Campaign``, ``hevo eval``, ``hevo try``) and built from the typed configs."""
+
+    simulator: PluginChoice[Simulator]
+    interface: PluginChoice[Interface]
+    agent: PluginChoice[TaskAgent]
+    optimizer: PluginChoice[Optimizer]
+    selector: PluginChoice[Selector]
+    executor: PluginChoice[Executor]
+
+    @classmethod
+    def of(cls, spec: CampaignSpec, reg: Registry) -> SpecPlugins:
+        return cls(**{k: PluginChoice.of(reg, k, spec.section(k)) for k in PLUGIN_KINDS})
 
 
 # --------------------------------------------------------------------------- settings

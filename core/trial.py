@@ -10,10 +10,10 @@ import shutil
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
+from .contracts import Simulator
 from .errors import HevoError, SpecError, unknown_name
-from .evaluation import Evaluator, InProcess, Request, RolloutSettings
+from .evaluation import Evaluator, InProcess, PluginChoice, Request, RolloutSettings
 from .harness import HarnessRepo, init_harness
 from .live import LiveView, subscribe
 from .models import Case, Rollout
@@ -56,11 +56,9 @@ def try_case(spec_path: Path, case: str | Case, harness_ref: str | None = None,
         c = case if isinstance(case, Case) else Case.parse(case)
     except ValueError as e:
         raise HevoError(f"--case: {e}") from None
-    reg = registry()
-    simcls: Any = reg.get("simulator", spec.simulator.type)
-    sim_sec = spec.section("simulator")
-    sim_sec.pop("type")
-    tasks = simcls.task_names(simcls.Config(**sim_sec))
+    sim: PluginChoice[Simulator] = PluginChoice.of(registry(), "simulator",
+                                                   spec.section("simulator"))
+    tasks = sim.plugin.task_names(sim.config)
     if c.task not in tasks:
         raise SpecError([f"--case: {unknown_name('task', c.task, tasks)}"], str(spec_path))
 

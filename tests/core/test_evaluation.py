@@ -17,14 +17,17 @@ from hevo.core.evaluation import (
     Evaluator,
     InProcess,
     JournalBudget,
+    PluginChoice,
     Request,
     RolloutCache,
     RolloutSettings,
+    SpecPlugins,
     SpendBudget,
 )
 from hevo.core.harness import HarnessRepo
 from hevo.core.journal import Journal
 from hevo.core.models import Case
+from hevo.core.plugins import registry
 from hevo.core.rollout import RolloutWorld
 from hevo.core.seeding import rollout_seed
 
@@ -161,3 +164,20 @@ def test_the_rollout_cache_and_budgets(fake_campaign: Callable[..., FakeCampaign
                    error=None, cost_usd=0.25)
     assert jb.spent() == 0.25 and jb.over() and jb.reason and "would be exceeded" in jb.reason
     journal.close()
+
+
+def test_plugin_sections_are_validated_once_into_typed_choices(
+        fake_campaign: Callable[..., FakeCampaign], tmp_path: Path) -> None:
+    from hevo.core import PluginError, Selector
+    from pydantic import ValidationError
+
+    spec = fake_campaign(root=tmp_path, executor={"type": "local", "workers": 3}).load()
+    plugins = SpecPlugins.of(spec, registry())
+    assert plugins.executor.config.workers == 3  # type: ignore[attr-defined]
+    assert plugins.agent.section == spec.section("agent")  # what jobs carry, as written
+    sel = plugins.selector.build()
+    assert isinstance(sel, Selector) and sel.config is plugins.selector.config
+    with pytest.raises(ValidationError):
+        PluginChoice.of(registry(), "agent", {"type": "fake_agent", "noise": "0.1"})
+    with pytest.raises(PluginError, match="fake_agnet"):
+        PluginChoice.of(registry(), "agent", {"type": "fake_agnet"})
