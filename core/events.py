@@ -4,8 +4,8 @@
 ...fields}``. Every event hevo writes has a model here, whose fields are exactly what its writer
 passes to :meth:`hevo.core.journal.Journal.append`; a record with a field its model does not
 name is refused (``extra="forbid"``), on write and on read. Two values are open-ended on
-purpose, and typed so: a round's ``timings`` (names of the round's phases -> seconds) and
-nothing else.
+purpose, and typed as such: a round's ``timings`` (the round's phases -> seconds) and a
+decision's ``statistic`` (the numbers a selector names -> values).
 
 Reading is lenient about *absent* fields, strict about everything else: a journal written before
 a field existed still reads (the field takes its default), but a field of the wrong type, an
@@ -41,6 +41,7 @@ from .models import (
     ExitReason,
     GateCheck,
     GateResult,
+    Round,
     StopReason,
     Usage,
 )
@@ -73,11 +74,6 @@ class Record(BaseModel):
             if missing:
                 raise ValueError(f"missing field(s) {', '.join(missing)}")
         return self
-
-    def given(self, name: str) -> Any:
-        """The field's value if the record had it, else None (an older journal's default is
-        not shown as if it had been written)."""
-        return getattr(self, name) if name in self.model_fields_set else None
 
 
 class Event(Record):
@@ -184,7 +180,8 @@ class DecisionRecord(Record):
 
     promote: bool = False
     reason: str = ""
-    statistic: dict[str, float] = Field(default_factory=dict)
+    statistic: dict[str, float] = Field(default_factory=dict, description="Open-ended: the "
+                                        "numbers the selector decided on, by its own names.")
     request: int = 0
 
 
@@ -211,10 +208,8 @@ class RoundRecord(Record):
     def promoted(self) -> bool:
         return bool(self.decision and self.decision.promote and self.challenger)
 
-    def to_round(self) -> Any:
+    def to_round(self) -> Round:
         """The :class:`hevo.core.models.Round` (what resume continues from)."""
-        from .models import Round
-
         return Round.model_validate(self.model_dump(exclude_unset=True))
 
 
