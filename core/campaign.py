@@ -20,6 +20,7 @@ from . import evaluation
 from .contracts import Executor, Optimizer, ProposalRequest, Selector, TaskAgent
 from .errors import BudgetExceeded, HarnessError, ResumeError
 from .evaluation import Evaluator, JournalBudget, RolloutCache, RolloutSettings, SpecPlugins
+from .events import read_spec, versioned_spec
 from .evidence import build_evidence
 from .gate import check as gate_check
 from .harness import HarnessRepo, Workspace, init_harness, remove_tree
@@ -106,7 +107,7 @@ class Campaign:
         resolved = red.json(dump_resolved(self.spec))
         spec_file = self.dir / "spec.json"
         if spec_file.exists():
-            old = red.json(json.loads(spec_file.read_text()))
+            old = red.json(read_spec(self.dir))  # its schema_version checked and left out
             diffs = _diff(old, resolved, skip=MUTABLE_FIELDS)
             if diffs:
                 raise ResumeError(
@@ -116,7 +117,7 @@ class Campaign:
                     + "\nfix: restore the spec, or set a new results_dir (and name) for a new "
                     "campaign")
         else:
-            atomic_write(spec_file, json.dumps(resolved, indent=2))
+            atomic_write(spec_file, json.dumps(versioned_spec(resolved), indent=2))
         h = self.spec.harness
         if not h.repo.exists() or (h.repo.is_dir() and not any(h.repo.iterdir())):
             assert h.init_from is not None  # the spec validator guarantees it
@@ -171,15 +172,9 @@ class Campaign:
         """Run every case of ``cases`` under harness ``sha`` (see :meth:`Evaluator.evaluate`)."""
         return self.engine.evaluate(sha, cases, label)
 
-    def journal_last(self, event: str, **match: Any) -> dict[str, Any] | None:
-        return evaluation.journal_last(self.journal, event, **match)
-
-    def journal_has(self, event: str, **match: Any) -> bool:
-        return evaluation.journal_has(self.journal, event, **match)
-
     # ------------------------------------------------------------------ budget
     def spent_usd(self) -> float:
-        return JournalBudget(self.journal, self.spec.budget_usd).spent()
+        return self.journal.state.spent_usd
 
     # ------------------------------------------------------------------ the loop
     def run(self) -> CampaignResult:
@@ -204,7 +199,8 @@ class Campaign:
 
     def _run(self) -> CampaignResult:
         spec = self.spec
-        started = self.journal.last("campaign_started")
+        state = self.journal.state  # kept current by every append
+        started = state.started
         if started is None:
             base = self.repo.resolve(spec.harness.ref)
             self.journal.append("campaign_started", baseline=base, harness=str(spec.harness.repo),
@@ -213,10 +209,10 @@ class Campaign:
             self.repo.set_ref(self.repo.ref("champion"), base)
             self.repo.set_ref(self.repo.branch, base)
         else:
-            base = started["baseline"]
-            self.reporter.message(f"resuming {self.dir} at journal record {len(self.journal.records)}")
+            base = started.baseline
+            self.reporter.message(f"resuming {self.dir} at journal record {len(state.events)}")
         self._baseline = base
-        self._rounds = [Round.model_validate(r["round"]) for r in self.journal.events("round")]
+        self._rounds = state.round_models()
         champion = base
         for rnd in self._rounds:
             if rnd.decision and rnd.decision.promote and rnd.challenger:
@@ -236,7 +232,7 @@ class Campaign:
             self.reg.notify("hevo_round_finished", run_dir=str(self.dir), round=rnd)
 
         heldout = self._heldout(champion)
-        if not self.journal.last("campaign_finished"):
+        if state.finished is None:
             self.journal.append("campaign_finished", champion=champion, baseline=base,
                                 rounds=len(self._rounds))
         self.reg.notify("hevo_campaign_finished", run_dir=str(self.dir), champion=champion)
@@ -248,19 +244,7 @@ class Campaign:
         return f"{which}-{sha[:12]}"
 
     def _rejected_log(self) -> tuple[RejectedEntry, ...]:
-        out: list[RejectedEntry] = []
-        for g in self.journal.events("gate"):
-            if not g["passed"]:
-                out.append(RejectedEntry(round=g["round"], commit=g.get("commit"),
-                                         summary=g.get("summary", ""),
-                                         reason="gate: " + "; ".join(g["reasons"])[:500]))
-        for rnd in self._rounds:
-            if rnd.decision and not rnd.decision.promote:
-                out.append(RejectedEntry(round=rnd.index, commit=rnd.challenger,
-                                         summary=rnd.summary, reason=rnd.decision.reason,
-                                         successes=rnd.challenger_successes,
-                                         champion_successes=rnd.champion_successes))
-        return tuple(sorted(out, key=lambda e: e.round))
+        return self.journal.state.rejected_log()
 
     def _round(self, t: int, champion: str, champ_eval: Evaluation) -> tuple[Round, Evaluation]:
         spec = self.spec
@@ -275,23 +259,21 @@ class Campaign:
             self._timing["evidence_s"] += time.monotonic() - t_ev
 
         # ---- propose + gate (resumable per attempt)
-        gates = [g for g in self.journal.events("gate") if g["round"] == t]
-        passed = next((g for g in gates if g["passed"]), None)
-        usage = Usage()
-        for p in self.journal.events("proposal"):
-            if p["round"] == t:
-                usage = usage + Usage.model_validate(p.get("usage", {}))
-        challenger: str | None = passed["commit"] if passed else None
-        summary = passed.get("summary", "") if passed else ""
-        gate: GateResult | None = GateResult.model_validate(passed["result"]) if passed else None
+        rs = self.journal.state.round_states.get(t)
+        gates = list(rs.gates) if rs else []  # before this run's attempts
+        passed = rs.passed if rs else None
+        usage = rs.proposal_usage() if rs else Usage()
+        challenger: str | None = passed.commit if passed else None
+        summary = passed.summary if passed else ""
+        gate: GateResult | None = passed.result if passed else None
         attempts = len(gates)
         if passed is None:
             start = champion
             repair: tuple[str, ...] = ()
             if gates:  # resume a repair: the failed commit is kept under refs/hevo/.../attempts
                 last = gates[-1]
-                start = last.get("commit") or champion
-                repair = tuple(last["reasons"])
+                start = last.commit or champion
+                repair = tuple(last.reasons)
             # a clone of the optimizer's own: nothing it writes reaches the real repository
             ws = Workspace.create(self.repo, champion, self.dir / "workspaces" / f"r{t:03d}",
                                   start=start)
@@ -305,6 +287,7 @@ class Campaign:
                         protected_paths=tuple(spec.protected_paths),
                         seed=stable_seed(spec.seed, "optimizer", t, attempts), repair=repair,
                         transcript_dir=rdir / "optimizer",
+                        sandbox=spec.sandbox.model_dump(mode="json"),
                     )
                     self.reporter.message(f"round {t}: optimizer {spec.optimizer.type} "
                                           f"proposing (attempt {attempts}/{max_attempts})")
@@ -353,8 +336,8 @@ class Campaign:
         assert gate is not None
         if challenger is None:
             # the journal, not `gates` (read before this run's attempts), knows the last one
-            tried = [g for g in self.journal.events("gate") if g["round"] == t]
-            last_commit = tried[-1].get("commit") if tried else None
+            tried = self.journal.state.round_states[t].gates
+            last_commit = tried[-1].commit if tried else None
             rnd = Round(index=t, champion=champion, challenger=None, gate=gate, attempts=attempts,
                         champion_successes=champ_eval.successes, challenger_successes=None,
                         decision=Decision(promote=False, reason="no challenger passed the gate "
@@ -476,7 +459,7 @@ class Campaign:
             nodes.insert(1, ("baseline", self._baseline))
         for name, sha in nodes:
             ev = self.evaluate(sha, self.heldout, self._label(sha, "heldout"))
-            if not self.journal_has("heldout", commit=sha):
+            if self.journal.state.heldout_of(sha) is None:
                 self.journal.append("heldout", node=name, commit=sha, successes=ev.successes,
                                     n=ev.n)
             out.append({"node": name, "commit": sha, "successes": ev.successes, "n": ev.n})

@@ -228,9 +228,7 @@ class JournalBudget:
         self.reason: str | None = None
 
     def spent(self) -> float:
-        total = sum(float(r.get("cost_usd", 0.0)) for r in self.journal.events("rollout"))
-        total += sum(float(r.get("cost_usd", 0.0)) for r in self.journal.events("proposal"))
-        return total
+        return self.journal.state.spent_usd
 
     def over(self) -> bool:
         """True when the next rollout would take spending past the budget (estimated by the
@@ -238,9 +236,8 @@ class JournalBudget:
         b = self.limit
         if b is None:
             return False
-        costs = [float(r.get("cost_usd", 0.0)) for r in self.journal.events("rollout")]
         spent = self.spent()
-        nxt = sum(costs) / len(costs) if costs else 0.0
+        nxt = self.journal.state.mean_rollout_usd
         if spent + nxt > b:
             self.reason = (f"budget of ${b:.2f} would be exceeded (spent ${spent:.4f}, next "
                            f"rollout about ${nxt:.4f}); run again with a larger budget_usd "
@@ -289,15 +286,6 @@ class RolloutCache:
 
     def store(self, key: str, run_dir: Path, r: Rollout) -> None:
         records.store_cached(self.dir, key, run_dir, r)
-
-
-def journal_last(journal: Journal, event: str, **match: Any) -> dict[str, Any] | None:
-    return next((r for r in reversed(journal.events(event))
-                 if all(r.get(k) == v for k, v in match.items())), None)
-
-
-def journal_has(journal: Journal, event: str, **match: Any) -> bool:
-    return any(all(r.get(k) == v for k, v in match.items()) for r in journal.events(event))
 
 
 # --------------------------------------------------------------------------- the engine
@@ -424,12 +412,10 @@ class Evaluator:
         left to run before anything runs."""
         done: dict[str, dict[str, Rollout]] = {}
         todo: list[tuple[Request, list[Case]]] = []
-        logged = ({(e["label"], e["case"]) for e in self.journal.events("rollout")}
-                  if self.journal is not None else set())
         for req in requests:
             got = done[req.label] = self.finished(req)
             for k, r in got.items():  # records written just before a crash
-                if self.journal is not None and (req.label, k) not in logged:
+                if self.journal is not None and not self.journal.state.has_rollout(req.label, k):
                     self._log(req, r)
             left = [c for c in req.cases if c.key not in got]
             if left:
@@ -542,16 +528,14 @@ class Evaluator:
     # ---- whole evaluations (journaled)
     def started(self, label: str, sha: str, cases: CaseSet) -> None:
         """Evaluation ``label`` begins (journaled once, however often it resumes)."""
-        if self.journal is not None and not journal_has(self.journal, "evaluation_started",
-                                                        label=label):
+        if self.journal is not None and self.journal.state.evaluation(label).started is None:
             self.journal.append("evaluation_started", label=label, commit=sha,
                                 case_set=cases.name, n=len(cases))
         self.reporter.evaluation_started(label, len(cases), 0)
 
     def completed(self, label: str, ev: Evaluation) -> Evaluation:
         """Evaluation ``label`` is final: journaled once, kept, reported."""
-        if self.journal is not None and not journal_has(self.journal, "evaluation_finished",
-                                                        label=label):
+        if self.journal is not None and self.journal.state.evaluation(label).finished is None:
             self.journal.append("evaluation_finished", label=label, commit=ev.harness_commit,
                                 case_set=ev.case_set, **evaluation_record(ev),
                                 usage=ev.usage.model_dump())

@@ -235,8 +235,11 @@ HOSTILE = textwrap.dedent('''
                             time_limit_s=9, max_turns=9, max_frames=12)
     assert records.store_cached(run / "cache", key, run, out)
     j = Journal(run / "journal.jsonl")
-    j.append("gate", passed=False, reasons=["tests failed:\\n" + dumps[3]], env=env,
-             output=dumps[0])
+    # a gate verdict carrying the dumps where a gate puts a harness's text: its reasons, the
+    # summary and the tests' output
+    j.append("gate", round=1, attempt=1, commit=None, passed=False, failures=["tests_failed"],
+             reasons=["tests failed:\\n" + dumps[3]], summary=dumps[0][:200],
+             result={"passed": False, "tests_output": json.dumps(env) + dumps[0]})
     j.close()
     # evidence from a record that was never redacted (an older hevo's), as well as the new one
     build_evidence(Evaluation(harness_commit="a" * 40, case_set="train", rollouts=(out,)),
