@@ -18,7 +18,7 @@ and in one round (in the driver): ``optimizer.propose`` -> gate -> ``executor.ru
 from __future__ import annotations
 
 import abc
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar, Literal
@@ -377,6 +377,9 @@ class ProposalRequest:
     seed: int
     repair: tuple[str, ...] = ()
     transcript_dir: Path | None = None
+    #: the spec's ``sandbox:`` section (JSON), for an optimizer that runs code (a CLI) in hevo's
+    #: sandbox: its mode and limits (:func:`hevo.core.sandbox.policy_from_spec` reads it)
+    sandbox: Mapping[str, Any] = field(default_factory=dict)
 
 
 class Optimizer(Plugin):

@@ -111,9 +111,8 @@ class AgenticOptimizer(Optimizer):
         ro = [str(request.evidence_dir.resolve()), str(rejected_file.resolve()),
               *binary_paths(self.binary())]
         rw = [str(request.worktree.resolve()), str(home.resolve())]
-        # the spec's sandbox section, once the campaign passes it (ProposalRequest.sandbox)
-        section = getattr(request, "sandbox", None) or {}
-        return policy_from_spec(section, ro_binds=tuple((p, p) for p in ro),
+        # the spec's sandbox section: its mode and limits (the paths and network are ours)
+        return policy_from_spec(dict(request.sandbox), ro_binds=tuple((p, p) for p in ro),
                                 rw_binds=tuple((p, p) for p in rw), network="host",
                                 wall_s=None)
 

@@ -108,6 +108,23 @@ def test_instructions_follow_the_paper(champion: Any) -> None:
     assert out.startswith(f"Fix {wt} using {req.evidence_dir}; cost $5;")
 
 
+def test_the_specs_sandbox_section_reaches_the_cli(champion: Any, tmp_path: Path) -> None:
+    """The campaign passes the spec's ``sandbox:`` section: the CLI optimizer's sandbox takes its
+    mode and limits (its paths and network stay the optimizer's own)."""
+    _, ws, sha = champion
+    opt = CodexOptimizer(CodexOptimizer.Config(binary=sys.executable))
+    home, rejected = tmp_path / "home", tmp_path / "rejected.md"
+    home.mkdir()
+    rejected.write_text("")
+    default = opt.sandbox_policy(request(ws.path, sha), home, rejected)
+    set_ = opt.sandbox_policy(request(ws.path, sha, sandbox={"mode": "off", "nproc": 17,
+                                                              "memory_mb": 1234}), home, rejected)
+    assert (set_.mode, set_.nproc, set_.memory_mb) == ("off", 17, 1234)
+    assert (default.nproc, default.memory_mb) != (17, 1234)
+    assert set_.network == default.network == "host"
+    assert set_.rw_binds == default.rw_binds and set_.wall_s is None
+
+
 def test_commit_message() -> None:
     assert commit_message("**Verify grasp before lifting**\n\nbecause ...", 3, "codex") == \
         ("Verify grasp before lifting", "because ...")
