@@ -51,7 +51,9 @@ def test_host_that_refuses_to_die(world: Make, check: Check) -> None:
     """The harness's own process makes itself hard to end: no parent-death signal, catchable
     signals ignored, ``os._exit`` and ``sys.exit`` that never return; then a daemon. Ending a
     step must not depend on the untrusted process's cooperation."""
-    w = hostile(world(), on_build="""
+    # it hangs while loading: the gate's load check ends it at its limit (10 s here, so the
+    # test does not wait the corpus's 30 s for a verdict that is the same)
+    w = hostile(world(spec={"gate": {"load_timeout_s": 10}}), on_build="""
         import ctypes, signal
         try:
             ctypes.CDLL(None).prctl(1, 0, 0, 0, 0)  # PR_SET_PDEATHSIG: none
