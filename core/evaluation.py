@@ -124,9 +124,11 @@ class PluginChoice(Generic[P]):
     section: dict[str, Any]
 
     @classmethod
-    def of(cls, reg: Registry, kind: str, section: Mapping[str, Any]) -> PluginChoice[Any]:
+    def of(cls, reg: Registry, kind: str, section: Mapping[str, Any],
+           config: PluginConfig | None = None) -> PluginChoice[Any]:
         """Validate ``section`` (``{"type": name, **config}``) for a plugin of ``kind``
-        (annotate the result with the kind's class: ``PluginChoice[Simulator]``).
+        (annotate the result with the kind's class: ``PluginChoice[Simulator]``); ``config``,
+        when given and of the plugin's ``Config`` class, is that section already validated.
 
         Raises:
             PluginError: no such plugin of that kind.
@@ -137,7 +139,9 @@ class PluginChoice(Generic[P]):
         base = PLUGIN_KINDS[kind]
         if not issubclass(found, base):  # registration checked the class; this keeps mypy honest
             raise PluginError(f"{found.__qualname__} is not a {base.__name__}")
-        return PluginChoice[Any](plugin=found, config=found.Config(**sec), section=dict(section))
+        if config is None or type(config) is not found.Config:
+            config = found.Config(**sec)
+        return PluginChoice[Any](plugin=found, config=config, section=dict(section))
 
     def build(self) -> P:
         return self.plugin(self.config)
@@ -157,7 +161,9 @@ class SpecPlugins:
 
     @classmethod
     def of(cls, spec: CampaignSpec, reg: Registry) -> SpecPlugins:
-        return cls(**{k: PluginChoice.of(reg, k, spec.section(k)) for k in PLUGIN_KINDS})
+        # the configs load_spec validated are used as they are: each is validated once
+        return cls(**{k: PluginChoice.of(reg, k, spec.section(k), spec.plugin_config(k))
+                      for k in PLUGIN_KINDS})
 
 
 # --------------------------------------------------------------------------- settings

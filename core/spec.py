@@ -11,7 +11,15 @@ from types import UnionType
 from typing import Any, Literal, Union, get_args, get_origin
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    PrivateAttr,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from .errors import SpecError, suggest, unknown_name
 from .models import Case, CaseSet, StrictConfig
@@ -213,9 +221,18 @@ class CampaignSpec(_Strict):
         return {k: self.section(k) for k in ("simulator", "interface", "agent", "optimizer",
                                              "selector", "executor")}
 
+    #: the plugin configs :func:`load_spec` validated, by section (see :meth:`plugin_config`)
+    _configs: dict[str, Any] = PrivateAttr(default_factory=dict)
+
     def section(self, kind: str) -> dict[str, Any]:
         sec: PluginSection = getattr(self, kind)
         return {"type": sec.type, **(sec.model_extra or {})}
+
+    def plugin_config(self, kind: str) -> Any | None:
+        """The typed config of section ``kind`` as :func:`load_spec` validated it (None for a
+        spec not made by it, or a section changed since)."""
+        found = self._configs.get(kind)
+        return found[1] if found is not None and found[0] == self.section(kind) else None
 
 
 #: strict types: what a value must be (YAML ``true`` is no number, ``'90'`` is no float)
@@ -576,6 +593,8 @@ def load_spec(path: Path, registry: Any | None = None,
 
     if problems:
         raise SpecError(problems, src)
+    # kept with the section they were made from, so that a changed section is validated anew
+    spec._configs = {k: (spec.section(k), v) for k, v in configs.items()}
     return spec
 
 

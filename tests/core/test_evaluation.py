@@ -181,3 +181,13 @@ def test_plugin_sections_are_validated_once_into_typed_choices(
         PluginChoice.of(registry(), "agent", {"type": "fake_agent", "noise": "0.1"})
     with pytest.raises(PluginError, match="fake_agnet"):
         PluginChoice.of(registry(), "agent", {"type": "fake_agnet"})
+    # the configs are load_spec's own objects (validated once), also through a copy of the spec
+    for k in ("simulator", "interface", "agent", "optimizer", "selector", "executor"):
+        assert getattr(plugins, k).config is spec.plugin_config(k) is not None
+    assert SpecPlugins.of(spec.model_copy(), registry()).executor.config is \
+        plugins.executor.config
+    # a section changed after loading is validated again, not taken from load_spec
+    other = spec.model_copy(update={"executor": spec.executor.model_copy(
+        update={"workers": 1})})
+    assert other.plugin_config("executor") is None
+    assert SpecPlugins.of(other, registry()).executor.config.workers == 1  # type: ignore[attr-defined]
