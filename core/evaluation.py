@@ -78,6 +78,8 @@ class JobRunner(Protocol):
             should_stop: Callable[[], bool] | None = None,
             should_drain: Callable[[], bool] | None = None) -> list[RolloutOutcome]: ...
 
+    def close(self) -> None: ...
+
 
 class InProcess:
     """Runs jobs one after another in this process, which becomes their scene worker (``hevo
@@ -105,6 +107,9 @@ class InProcess:
             on_done(job, outcome)
             out.append(outcome)
         return out
+
+    def close(self) -> None:
+        """Nothing of its own: the world is its owner's to close."""
 
 
 # --------------------------------------------------------------------------- plugins
@@ -484,9 +489,7 @@ class Evaluator:
     def close(self) -> None:
         """Close the runner this evaluator made (a runner it was given is its owner's)."""
         if self._made and self._runner is not None:
-            close = getattr(self._runner, "close", None)
-            if close is not None:
-                close()
+            self._runner.close()
             self._runner, self._made = None, False
 
     # ---- the cache
