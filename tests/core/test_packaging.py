@@ -47,3 +47,16 @@ def test_builtin_entry_point_is_declared() -> None:
     eps = _config()["project"]["entry-points"]["hevo"]
     assert eps == {"builtin": "hevo.plugins.builtin"}
     assert _config()["project"]["scripts"]["hevo"] == "hevo.core.cli:main"
+
+
+def test_conftest_is_imported_at_module_level_only() -> None:
+    """Two folders have a ``conftest`` module (tests/ and tests/security/): a function-level
+    ``from conftest import`` resolves to whichever one pytest imported last, so a test passes
+    alone and fails in the full run. Module-level imports resolve while the test file loads."""
+    import re
+
+    root = Path(__file__).resolve().parents[1]
+    late = [f"{p.relative_to(root)}:{i}" for p in root.rglob("*.py")
+            for i, line in enumerate(p.read_text().splitlines(), 1)
+            if re.match(r"\s+(from conftest import|import conftest)", line)]
+    assert not late, f"import conftest at module level: {late}"

@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from conftest import BASE_SPEC, FAKE_HARNESS, merge
 from hevo.core.events import (
     SCHEMA_KEY,
     SCHEMA_VERSION,
@@ -35,7 +36,6 @@ C0, C1, C2 = "0" * 40, "1" * 40, "2" * 40
 def real_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Any, Any]:
     """A finished campaign on the fakes (3 rounds, early stopping on: promotions, rejections,
     a partial evaluation), and the Campaign object that ran it."""
-    from conftest import BASE_SPEC, FAKE_HARNESS, merge
     from hevo.core.campaign import Campaign
     from hevo.core.harness import init_harness
     from hevo.core.plugins import reset_registry

@@ -4,6 +4,7 @@ the step (a double-forked ``setsid`` daemon included), descriptors passed in, an
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import random
@@ -185,7 +186,12 @@ def test_no_network_with_none_and_the_host_s_with_host() -> None:
     srv.bind(("127.0.0.1", 0))
     srv.listen(4)
     port = srv.getsockname()[1]
-    threading.Thread(target=lambda: [srv.accept() for _ in range(2)], daemon=True).start()
+    def accept() -> None:  # until the test closes the socket
+        with contextlib.suppress(OSError):
+            while True:
+                srv.accept()[0].close()
+
+    threading.Thread(target=accept, daemon=True).start()
     code = py(f"""
         import socket
         try:
