@@ -38,6 +38,7 @@ from .models import (
 )
 from .plugins import Registry, registry
 from .redact import Redactor
+from .runstate import label_of
 from .seeding import stable_seed
 from .selection import (
     BlockRequest,
@@ -218,7 +219,7 @@ class Campaign:
             if rnd.decision and rnd.decision.promote and rnd.challenger:
                 champion = rnd.challenger
         self._champion = champion
-        champ_eval = self.evaluate(champion, self.train, self._label(champion, "train"))
+        champ_eval = self.evaluate(champion, self.train, label_of(champion, "train"))
 
         for t in range(len(self._rounds) + 1, spec.rounds + 1):
             rnd, champ_eval = self._round(t, champion, champ_eval)
@@ -239,9 +240,6 @@ class Campaign:
         self._cleanup_worktrees()
         return CampaignResult(champion=champion, baseline=base, rounds=self._rounds,
                               heldout=heldout)
-
-    def _label(self, sha: str, which: str) -> str:
-        return f"{which}-{sha[:12]}"
 
     def _rejected_log(self) -> tuple[RejectedEntry, ...]:
         return self.journal.state.rejected_log()
@@ -350,9 +348,9 @@ class Campaign:
             return rnd, champ_eval
 
         self.repo.set_ref(self.repo.ref("challenger", f"r{t:03d}"), challenger)
-        ch_label = self._label(challenger, "train")
+        ch_label = label_of(challenger, "train")
         self.engine.started(ch_label, challenger, self.train)
-        champ_label = self._label(champion, "train")
+        champ_label = label_of(champion, "train")
 
         def run_block(requests: Sequence[BlockRequest]) -> BlockResult:
             got: dict[str, list[Rollout]] = {}
@@ -458,7 +456,7 @@ class Campaign:
         if self.spec.heldout_baseline and self._baseline != champion:
             nodes.insert(1, ("baseline", self._baseline))
         for name, sha in nodes:
-            ev = self.evaluate(sha, self.heldout, self._label(sha, "heldout"))
+            ev = self.evaluate(sha, self.heldout, label_of(sha, "heldout"))
             if self.journal.state.heldout_of(sha) is None:
                 self.journal.append("heldout", node=name, commit=sha, successes=ev.successes,
                                     n=ev.n)
