@@ -11,7 +11,8 @@ Sections (each skipped, with the reason in the JSON, where its packages are miss
   physics steps/s, for each N in ``--sizes``.
 * ``rollouts_mjwarp``: scripted rollouts per second through hevo's whole rollout path (the
   ``scripted`` agent, the ``baseline`` harness, the ``camera`` interface, the ``mjwarp`` simulator)
-  with the ``batched`` executor, ``--rollouts`` of them, ``--concurrency`` at once.
+  with the ``batched`` executor, ``--rollouts`` of them, ``--concurrency`` at once, in
+  ``--processes`` scene worker processes (each with a batch of concurrency/processes worlds).
 * ``rollouts_robosuite``: the same jobs on the ``robosuite`` plugin with the ``local`` executor,
   one worker process per CPU core (needs robosuite).
 * ``agreement``: the same cases from the same initial states in C MuJoCo (float64, the
@@ -326,6 +327,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=None, help="timed control steps per size")
     ap.add_argument("--rollouts", type=int, default=None, help="scripted rollouts per executor")
     ap.add_argument("--concurrency", type=int, default=None, help="batched rollouts at once")
+    ap.add_argument("--processes", type=int, default=1,
+                    help="batched executor's scene worker processes (each its own batch)")
     ap.add_argument("--no-graph", action="store_true", help="step without CUDA graph capture")
     ap.add_argument("--agreement-cases", type=int, default=8)
     ap.add_argument("--agreement-steps", type=int, default=140)
@@ -377,15 +380,18 @@ def main(argv: list[str] | None = None) -> int:
     section("agreement", lambda: bench_agreement(bundles, args.agreement_cases,
                                                  args.agreement_steps, args.device))
     root = Path(tempfile.mkdtemp(prefix="bench-mjwarp-"))
-    sim_mj = {"type": "mjwarp", "worlds": conc, "device": args.device, "tasks": ["lift"],
+    procs = max(1, args.processes)
+    sim_mj = {"type": "mjwarp", "worlds": -(-conc // procs), "device": args.device,
+              "tasks": ["lift"],
               "bundle_dir": str(bundles), "cuda_graph": not args.no_graph}
 
     def mj() -> dict[str, Any]:
         from hevo.plugins.executors.batched import BatchedExecutor
 
-        ex = BatchedExecutor(BatchedExecutor.Config(rollouts=conc))
+        ex = BatchedExecutor(BatchedExecutor.Config(rollouts=conc, processes=procs))
         out = bench_rollouts(ex, _jobs(root, n_roll, sim_mj, "lift", "mjwarp"))
         out["concurrency"] = conc
+        out["processes"] = procs
         return out
 
     def rs() -> dict[str, Any]:

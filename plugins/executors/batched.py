@@ -1,25 +1,29 @@
-"""Executor ``batched``: the rollouts of an evaluation at once, in one scene worker that owns the
-simulator's batch of worlds (the ``mjwarp`` simulator).
+"""Executor ``batched``: the rollouts of an evaluation at once, in scene workers that own the
+simulator's batches of worlds (the ``mjwarp`` simulator).
 
 Where the ``local`` executor runs one rollout per worker process, this one runs up to
-``rollouts`` of them at once in a single worker process, one thread per rollout. Each thread is
-the rollout's scene side exactly as :func:`hevo.core.worker.run_rollout` makes it (Scene,
-detector, Interface, real Controls, AgentSession), with the harness and the task agent in their
-own sandboxed processes as always; what the threads share is the simulator, so every
-``Scene.apply`` joins the next batched control step. A rollout whose agent is thinking is simply
-not in the step: its world waits (``idle: freeze``) or holds its controller goal (``idle:
-hold``), and the others go on. The detector is asked by ``run_rollout`` per world, as for any
-executor; harness code never reaches it.
+``rollouts`` of them at once in ``processes`` worker processes (default one), one thread per
+rollout, each new rollout going to the process with the fewest. Each thread is the rollout's
+scene side exactly as :func:`hevo.core.worker.run_rollout` makes it (Scene, detector,
+Interface, real Controls, AgentSession), with the harness and the task agent in their own
+sandboxed processes as always; what the threads of a process share is its simulator, so every
+``Scene.apply`` joins that batch's next control step. A rollout whose agent is thinking is
+simply not in the step: its world waits (``idle: freeze``) or holds its controller goal
+(``idle: hold``), and the others go on. With one process every rollout shares one batch; with
+several, each steps a batch of its own on the same device, and the rollouts' scene side (Python
+under one interpreter lock per process) runs on as many cores. The detector is asked by
+``run_rollout`` per world, as for any executor; harness code never reaches it.
 
 Failures: a rollout past its time limit plus ``grace_s`` ends with ``time_limit`` (its thread is
 abandoned, its world stays taken until the thread returns); a worker that dies ends every
-rollout in it with ``infra_error``, each retried by the one retry rule
-(:func:`hevo.core.worker.should_retry`) in a fresh worker. ``should_stop`` kills the worker
+rollout in it (and only those) with ``infra_error``, each retried by the one retry rule
+(:func:`hevo.core.worker.should_retry`) in a fresh worker. ``should_stop`` kills the workers
 (cancelling what runs); ``should_drain`` sends nothing new and waits for what runs.
 
-The worker writes nothing under the results directory: outcomes go back over a pipe and the
+The workers write nothing under the results directory: outcomes go back over a pipe and the
 driver's ``on_done`` stores them.
 """
+
 
 from __future__ import annotations
 
@@ -159,16 +163,49 @@ class _Flight:
     deadline: float
 
 
+class _Worker:
+    """One scene worker process and the rollouts sent to it."""
+
+    def __init__(self, ctx: Any, concurrency: int) -> None:
+        parent, child = ctx.Pipe()
+        self.proc = ctx.Process(target=_worker_main, args=(child, concurrency), daemon=True)
+        self.proc.start()
+        child.close()
+        self.conn: Connection = parent
+        self.flights: dict[int, _Flight] = {}
+        self.abandoned: set[int] = set()
+
+    def busy(self) -> int:
+        return len(self.flights) + len(self.abandoned)
+
+    def kill(self) -> None:
+        try:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            pass
+        self.proc.join(5)
+        self.conn.close()
+
+
 class BatchedExecutor(Executor):
-    """Runs the rollouts of an evaluation together in one worker that owns the world batch."""
+    """Runs the rollouts of an evaluation together in workers that own the world batches."""
 
     name = "batched"
 
     class Config(PluginConfig):
         rollouts: int = Field(
             64, ge=1, le=65536,
-            description="Rollouts run at once (threads of the one worker). Keep it at most the "
-                        "simulator's worlds per task (mjwarp: simulator.worlds).")
+            description="Rollouts run at once (threads of the workers). Keep it at most the "
+                        "simulator's worlds per task times `processes` (mjwarp: "
+                        "simulator.worlds).")
+        processes: int = Field(
+            1, ge=1, le=256,
+            description="Scene worker processes. Each owns a batch of its own (mjwarp: "
+                        "`simulator.worlds` worlds per task, one GPU context) and runs up to "
+                        "rollouts/processes of the rollouts, whose scene side (controls, "
+                        "perception, the session) is Python under that process's one "
+                        "interpreter lock: on a machine with many cores, more processes serve "
+                        "more rollouts at once. 1 keeps every rollout in one batch.")
         grace_s: float = Field(
             30.0, ge=0, le=3600,
             description="Time past a rollout's limit before the driver gives it up as "
@@ -183,38 +220,25 @@ class BatchedExecutor(Executor):
     def __init__(self, config: PluginConfig | None = None) -> None:
         super().__init__(config)
         self._ctx = mp.get_context("spawn")
-        self._proc: Any = None
-        self._conn: Connection | None = None
-
-    def _start(self) -> None:
-        parent, child = self._ctx.Pipe()
-        proc = self._ctx.Process(target=_worker_main, args=(child, self.config.rollouts),
-                                 daemon=True)
-        proc.start()
-        child.close()
-        self._proc, self._conn = proc, parent
+        self._workers: list[_Worker | None] = [None] * self.config.processes
 
     def _kill(self) -> None:
-        if self._proc is not None:
-            try:
-                os.killpg(self._proc.pid, signal.SIGKILL)
-            except (ProcessLookupError, PermissionError):
-                pass
-            self._proc.join(5)
-        if self._conn is not None:
-            self._conn.close()
-        self._proc = self._conn = None
+        for i, w in enumerate(self._workers):
+            if w is not None:
+                w.kill()
+            self._workers[i] = None
 
     def run(self, jobs: Sequence[RolloutJob],
             on_done: Callable[[RolloutJob, RolloutOutcome], None],
             should_stop: Callable[[], bool] | None = None,
             should_drain: Callable[[], bool] | None = None) -> list[RolloutOutcome]:
+        from multiprocessing.connection import wait as wait_conns
+
         from hevo.core.worker import failed_outcome, should_retry
 
         cfg = self.config
+        cap = -(-cfg.rollouts // cfg.processes)  # rollouts at once in one worker
         queue: deque[tuple[RolloutJob, int]] = deque((j, 1) for j in jobs)
-        flights: dict[int, _Flight] = {}
-        abandoned: set[int] = set()
         results: list[RolloutOutcome] = []
         next_id = 0
 
@@ -230,84 +254,100 @@ class BatchedExecutor(Executor):
                                              attempts=f.attempt,
                                              wall_s=time.monotonic() - f.sent))
 
+        def in_flight() -> bool:
+            return any(w is not None and w.flights for w in self._workers)
+
+        def received(w: _Worker, msg: Any) -> None:
+            kind, jid = msg[0], msg[1]
+            if kind == "started" and jid in w.flights:
+                f = w.flights[jid]
+                f.deadline = time.monotonic() + f.job.time_limit_s + cfg.grace_s
+            elif kind == "done":
+                w.abandoned.discard(jid)
+                f_done = w.flights.pop(jid, None)
+                if f_done is None:
+                    return
+                out: RolloutOutcome = msg[2]
+                r = out.rollout
+                if should_retry(r.exit_reason, f_done.attempt, f_done.job.retries):
+                    queue.appendleft((f_done.job, f_done.attempt + 1))
+                    return
+                if f_done.attempt > 1:
+                    out = RolloutOutcome(rollout=r.model_copy(update={"attempts": f_done.attempt}),
+                                         frames=out.frames)
+                finish(f_done.job, out)
+
+        def load(k: int) -> int:
+            w = self._workers[k]
+            return w.busy() if w is not None else 0
+
         try:
-            while queue or flights:
+            while queue or in_flight():
                 if should_stop is not None and should_stop():
                     self._kill()
-                    flights.clear()
                     break
                 if should_drain is not None and queue and should_drain():
                     queue.clear()
-                    if not flights:
+                    if not in_flight():
                         break
-                if self._proc is None or not self._proc.is_alive():
-                    if self._proc is not None:
-                        code = self._proc.exitcode
-                        self._kill()
-                        for f in list(flights.values()):
+                for i, w in enumerate(self._workers):
+                    if w is not None and not w.proc.is_alive():
+                        code = w.proc.exitcode
+                        w.kill()
+                        self._workers[i] = None
+                        for f in list(w.flights.values()):
                             lost(f, f"the batched worker died (exit code {code}) on attempt "
                                     f"{f.attempt}")
-                        flights.clear()
-                        abandoned.clear()
-                    if not queue:
-                        continue
-                    self._start()
-                assert self._conn is not None
-                busy = len(flights) + len(abandoned)
-                while queue and busy < cfg.rollouts:
+                # each job goes to the worker with the fewest rollouts, started when needed
+                while queue:
+                    i = min(range(len(self._workers)), key=load)
+                    if load(i) >= cap:
+                        break
+                    w = self._workers[i]
+                    if w is None:
+                        w = self._workers[i] = _Worker(self._ctx, cap)
                     job, attempt = queue.popleft()
                     now = time.monotonic()
-                    flights[next_id] = _Flight(job, attempt, now, now + cfg.start_timeout_s)
-                    self._conn.send((next_id, job))
+                    w.flights[next_id] = _Flight(job, attempt, now, now + cfg.start_timeout_s)
+                    w.conn.send((next_id, job))
                     next_id += 1
-                    busy += 1
+                live = [w for w in self._workers if w is not None]
+                deadlines = [f.deadline for w in live for f in w.flights.values()]
                 wait_s = 1.0
-                if flights:
-                    wait_s = max(0.0, min(1.0, min(f.deadline for f in flights.values())
-                                          - time.monotonic()))
-                if self._conn.poll(wait_s):
-                    try:
-                        msg = self._conn.recv()
-                    except (EOFError, OSError):
-                        continue  # the dead worker is handled at the top of the loop
-                    kind, jid = msg[0], msg[1]
-                    if kind == "started" and jid in flights:
-                        f = flights[jid]
-                        f.deadline = time.monotonic() + f.job.time_limit_s + cfg.grace_s
-                    elif kind == "done":
-                        abandoned.discard(jid)
-                        f_done = flights.pop(jid, None)
-                        if f_done is not None:
-                            out: RolloutOutcome = msg[2]
-                            r = out.rollout
-                            if should_retry(r.exit_reason, f_done.attempt, f_done.job.retries):
-                                queue.appendleft((f_done.job, f_done.attempt + 1))
-                            else:
-                                if f_done.attempt > 1:
-                                    out = RolloutOutcome(
-                                        rollout=r.model_copy(update={"attempts": f_done.attempt}),
-                                        frames=out.frames)
-                                finish(f_done.job, out)
+                if deadlines:
+                    wait_s = max(0.0, min(1.0, min(deadlines) - time.monotonic()))
+                ready = set(wait_conns([w.conn for w in live], wait_s)) if live else set()
+                for w in live:
+                    while w.conn in ready and w.conn.poll():
+                        try:
+                            msg = w.conn.recv()
+                        except (EOFError, OSError):
+                            break  # the dead worker is handled at the top of the loop
+                        received(w, msg)
                 now = time.monotonic()
-                for jid, f in list(flights.items()):
-                    if now >= f.deadline:
-                        del flights[jid]
-                        abandoned.add(jid)
-                        finish(f.job, failed_outcome(
-                            f.job, ExitReason.time_limit,
-                            f"given up after {f.job.time_limit_s:g} s (+{cfg.grace_s:g} s grace):"
-                            " rollout time limit", attempts=f.attempt, wall_s=now - f.sent))
+                for w in live:
+                    for jid, f in list(w.flights.items()):
+                        if now >= f.deadline:
+                            del w.flights[jid]
+                            w.abandoned.add(jid)
+                            finish(f.job, failed_outcome(
+                                f.job, ExitReason.time_limit,
+                                f"given up after {f.job.time_limit_s:g} s (+{cfg.grace_s:g} s "
+                                "grace): rollout time limit", attempts=f.attempt,
+                                wall_s=now - f.sent))
         except BaseException:
             self.close()
             raise
         return results
 
     def close(self) -> None:
-        if self._conn is not None:
-            try:
-                self._conn.send(None)
-            except (OSError, BrokenPipeError):
-                pass
-        if self._proc is not None:
-            self._proc.join(10)
+        for w in self._workers:
+            if w is not None:
+                try:
+                    w.conn.send(None)
+                except (OSError, BrokenPipeError):
+                    pass
+        for w in self._workers:
+            if w is not None:
+                w.proc.join(10)
         self._kill()

@@ -63,6 +63,29 @@ def test_outcomes_come_with_their_jobs(tmp_path: Path, harness: Path) -> None:
     assert not (tmp_path / "rollouts").exists()  # the worker wrote nothing
 
 
+def test_processes_share_the_rollouts_out(tmp_path: Path, harness: Path) -> None:
+    """With ``processes: 2`` the rollouts run in two scene workers (each opening its own
+    scenes), at most rollouts/processes at once in each, and still come back with their jobs."""
+    import json
+
+    trace = tmp_path / "opened.jsonl"
+    jobs = [_job(tmp_path, harness, f"lift:{s}", delay_s=0.2) for s in range(6)]
+    for j in jobs:
+        j.components["simulator"]["trace_file"] = str(trace)
+    seen: list[tuple[RolloutJob, RolloutOutcome]] = []
+    ex = BatchedExecutor(BatchedExecutor.Config(rollouts=4, processes=2))
+    try:
+        outs = ex.run(jobs, lambda j, o: seen.append((j, o)))
+    finally:
+        ex.close()
+    assert len(outs) == 6
+    for j, o in seen:
+        assert o.rollout.case == j.case and o.rollout.exit_reason == ExitReason.done
+    opened = [json.loads(line) for line in trace.read_text().splitlines()]
+    assert sorted(r["case"] for r in opened) == sorted(j.case.key for j in jobs)
+    assert len({r["pid"] for r in opened}) == 2  # both workers served rollouts
+
+
 def test_stop_cancels_and_drain_starts_nothing_new(tmp_path: Path, harness: Path) -> None:
     jobs = [_job(tmp_path, harness, f"lift:{s}") for s in range(6)]
     ex = BatchedExecutor(BatchedExecutor.Config(rollouts=2))
