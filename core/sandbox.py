@@ -35,6 +35,8 @@ API
     ``timed_out``, ``signal``, ``limit`` (``wall_s``/``cpu_s``/``file_mb`` when the kernel says
     which limit ended it), ``wall_s``; ``ok``; ``describe()``
 ``run(argv, policy, timeout=None, input=None, pass_fds=()) -> SandboxResult``
+``read_untrusted(path, limit)``  a file that sandboxed code could have written, read safely
+``walk_untrusted(root)``        the files under such a folder, links never followed
 ``SANDBOX_UID``     the uid a nested sandbox's children switch to
 ``$HEVO_BWRAP``     another bubblewrap executable (default: ``bwrap`` on the system's PATH)
 
@@ -86,13 +88,14 @@ import select
 import shutil
 import signal
 import site
+import stat
 import subprocess
 import sys
 import sysconfig
 import tempfile
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any, Literal
@@ -933,6 +936,54 @@ def run(argv: Sequence[str], policy: SandboxPolicy, timeout: float | None = None
 
 
 # --------------------------------------------------------------------------- helpers
+
+
+# --------------------------------------------------------------------------- what it wrote
+
+
+def read_untrusted(path: str | os.PathLike[str], limit: int) -> bytes | None:
+    """The bytes of ``path`` if it is a regular file of at most ``limit`` bytes, else None.
+
+    For every file hevo reads from a folder sandboxed code could write (a CLI's home, a
+    workspace): a link there may name the journal or ``/dev/zero``, a FIFO blocks its reader for
+    ever, a huge file fills hevo's memory. The file is opened without following a link and
+    without blocking, and read only when it is a regular file within the bound."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC)
+    except OSError:
+        return None
+    with os.fdopen(fd, "rb") as f:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode) or st.st_size > limit:
+            return None
+        data = f.read(limit + 1)
+    return data if len(data) <= limit else None
+
+
+def walk_untrusted(root: str | os.PathLike[str], max_files: int = 10_000) -> Iterator[Path]:
+    """The regular files under ``root`` (a folder sandboxed code could write), in a stable
+    order: links are never followed (a link to ``/`` is no tree to walk), ``root`` itself must
+    be a folder and no link, and at most ``max_files`` are given."""
+    top = os.fspath(root)
+    try:
+        if not stat.S_ISDIR(os.lstat(top).st_mode):
+            return
+    except OSError:
+        return
+    n = 0
+    for d, dirs, files in os.walk(top, followlinks=False):
+        dirs[:] = sorted(x for x in dirs if not os.path.islink(os.path.join(d, x)))
+        for name in sorted(files):
+            p = os.path.join(d, name)
+            try:
+                if not stat.S_ISREG(os.lstat(p).st_mode):
+                    continue
+            except OSError:
+                continue
+            n += 1
+            if n > max_files:
+                return
+            yield Path(p)
 
 
 def _depth(path: str) -> int:

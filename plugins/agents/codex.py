@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar, Literal
 
 from hevo.core import PluginConfig, PluginError, TaskAgent, Usage
+from hevo.core.sandbox import read_untrusted, walk_untrusted
 from pydantic import Field
 
 from ._cli import (
@@ -236,6 +237,10 @@ class CodexEvents:
             self._note(f"codex {typ}", {k: v for k, v in item.items() if k != "id"})
 
 
+#: the largest session log read for its usage (a bigger one is the CLI's, not Codex's)
+SESSION_LOG_LIMIT = 64 << 20
+
+
 def session_log_usage(home: Path, exclude: frozenset[str] = frozenset()
                       ) -> tuple[Usage, set[str]]:
     """Usage and the ids of the model responses in Codex's session logs under ``home``, less the
@@ -243,11 +248,14 @@ def session_log_usage(home: Path, exclude: frozenset[str] = frozenset()
     this survives a killed run."""
     total = Usage()
     seen: set[str] = set()
-    for f in sorted(home.glob("sessions/**/rollout-*.jsonl")):
-        try:
-            lines = f.read_text(errors="replace").splitlines()
-        except OSError:
+    # the home is the CLI's (untrusted): its links, FIFOs and huge files are never read
+    for f in walk_untrusted(home / "sessions"):
+        if not (f.name.startswith("rollout-") and f.name.endswith(".jsonl")):
             continue
+        data = read_untrusted(f, SESSION_LOG_LIMIT)
+        if data is None:
+            continue
+        lines = data.decode(errors="replace").splitlines()
         for line in lines:
             if '"token_usage_record"' not in line:
                 continue

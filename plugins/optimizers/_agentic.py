@@ -29,7 +29,6 @@ import os
 import re
 import shutil
 import string
-import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
@@ -37,7 +36,7 @@ from pathlib import Path
 from typing import Any, ClassVar, Literal
 
 from hevo.core import GateError, Optimizer, PluginConfig, Proposal, ProposalRequest, Usage
-from hevo.core.sandbox import SandboxPolicy, policy_from_spec
+from hevo.core.sandbox import SandboxPolicy, policy_from_spec, read_untrusted
 from hevo.plugins.agents._cli import binary_paths
 from pydantic import Field
 
@@ -128,7 +127,9 @@ class AgenticOptimizer(Optimizer):
         attempt_dir.mkdir(parents=True, exist_ok=True)
         home_root = (run_dir / "optimizer" if run_dir else attempt_dir.parent) / f"{self.cli}-home"
         home_root.mkdir(parents=True, exist_ok=True)
-        state_file = home_root / "hevo-session.json"
+        # hevo's own state lives beside the home, never in it: the home is the CLI's to write
+        # (a link planted there would turn this write into one of the journal)
+        state_file = home_root.parent / f"{self.cli}-session.json"
         state = _read_json(state_file)
         same_round = request.attempt > 1 and state.get("round") == request.round
         resume = state.get("id") if c.session == "campaign" or (
@@ -277,8 +278,10 @@ def land_commit(worktree: Path, champion: str, subject: str, body: str) -> str |
     changed. A HEAD that no longer descends from the champion is left for the gate to reject."""
     _remove_junk(worktree)
     head = _git(worktree, "rev-parse", "HEAD")
-    descends = subprocess.run(["git", "-C", str(worktree), "merge-base", "--is-ancestor",
-                               champion, head], capture_output=True).returncode == 0
+    from hevo.core.harness import git_run
+
+    descends = git_run(worktree, "merge-base", "--is-ancestor", champion, head,
+                       check=False).returncode == 0
     if not descends:
         return head
     dirty = bool(_git(worktree, "status", "--porcelain"))
@@ -328,9 +331,10 @@ def _run_dir(request: ProposalRequest) -> Path | None:
 
 
 def _read_json(path: Path) -> dict[str, Any]:
+    data = read_untrusted(path, 1 << 20)
     try:
-        v = json.loads(path.read_text())
-    except (OSError, ValueError):
+        v = json.loads(data) if data is not None else {}
+    except ValueError:
         return {}
     return v if isinstance(v, dict) else {}
 
