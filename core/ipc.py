@@ -5,6 +5,12 @@ The harness host and the agent host (untrusted) talk to the scene worker (truste
 numpy arrays travel as attachments and are rebuilt explicitly. Nothing is ever unpickled, so a
 hostile peer can send only data, and every frame is bounded in size: a peer that breaks the
 protocol gets a :class:`ProtocolError`, never code execution or unbounded memory.
+
+What a frame carries is also made fit for everything hevo writes from it (records, the journal,
+reports): every string (keys too) is valid Unicode (a lone surrogate, which JSON can escape but
+UTF-8 cannot hold, becomes U+FFFD), ``NaN`` and the infinities become ``null``, and a value
+nested deeper than :data:`MAX_DEPTH` is a :class:`ProtocolError` (a JSON reader refuses what is
+too deep, so a record holding it could be written but never read back).
 """
 
 from __future__ import annotations
@@ -20,6 +26,8 @@ import numpy as np
 #: the largest frame either side accepts (a 1280x720 PNG is ~1 MB; a 20k-point cloud ~0.5 MB)
 MAX_FRAME_BYTES = 64 * 1024 * 1024
 MAX_ATTACHMENTS = 256
+#: the deepest nesting of a message's values (a record adds a few levels; readers stop near 200)
+MAX_DEPTH = 64
 _DTYPES = frozenset({"uint8", "int8", "int16", "uint16", "int32", "uint32", "int64", "float32",
                      "float64", "bool"})
 _HEAD = struct.Struct(">II")  # header length, attachment count
@@ -56,7 +64,21 @@ def _encode(obj: Any, blobs: list[bytes]) -> Any:
     raise TypeError(f"cannot send a {type(obj).__name__}")
 
 
-def _decode(obj: Any, blobs: list[bytes]) -> Any:
+def valid_text(s: str) -> str:
+    """``s`` with every lone surrogate replaced by U+FFFD (valid text comes back unchanged:
+    only a lone surrogate encodes to bytes that are not UTF-8)."""
+    return s if s.isascii() else s.encode("utf-8", "surrogatepass").decode("utf-8", "replace")
+
+
+def _no_constant(_name: str) -> None:
+    return None  # NaN, Infinity, -Infinity: no JSON value, and no number a record can hold
+
+
+def _decode(obj: Any, blobs: list[bytes], depth: int = 0) -> Any:
+    if depth > MAX_DEPTH:
+        raise ProtocolError(f"a value nested deeper than {MAX_DEPTH} levels")
+    if isinstance(obj, str):
+        return valid_text(obj)
     if isinstance(obj, dict):
         if "__b__" in obj:
             i = obj["__b__"]
@@ -76,9 +98,9 @@ def _decode(obj: Any, blobs: list[bytes]) -> Any:
             if count * dtype.itemsize != len(data):
                 raise ProtocolError("array size does not match its shape")
             return np.frombuffer(data, dtype=dtype).reshape(spec[1]).copy()
-        return {k: _decode(v, blobs) for k, v in obj.items()}
+        return {valid_text(k): _decode(v, blobs, depth + 1) for k, v in obj.items()}
     if isinstance(obj, list):
-        return [_decode(v, blobs) for v in obj]
+        return [_decode(v, blobs, depth + 1) for v in obj]
     return obj
 
 
@@ -140,9 +162,11 @@ class Channel:
             raise ProtocolError("frame over the size bound")
         total = hlen
         try:
-            head = json.loads(self._read(hlen, deadline))
+            head = json.loads(self._read(hlen, deadline), parse_constant=_no_constant)
         except ValueError as e:
             raise ProtocolError(f"frame header is not JSON: {e}") from None
+        except RecursionError:
+            raise ProtocolError(f"a value nested deeper than {MAX_DEPTH} levels") from None
         blobs = []
         for _ in range(count):
             (blen,) = _LEN.unpack(self._read(_LEN.size, deadline))

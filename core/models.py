@@ -125,14 +125,41 @@ class ExitReason(StrEnum):
     harness_error = "harness_error"
 
 
+#: the most tokens a usage counts (exact as a float, so no price can overflow it)
+MAX_TOKENS = 10**15
+#: the most a usage costs
+MAX_COST_USD = 1e9
+
+
 class Usage(Frozen):
-    """Token usage of one agent run, or a sum of them."""
+    """Token usage of one agent run, or a sum of them.
+
+    The numbers come from what a CLI or an agent reports (untrusted): each is clamped into
+    range (a negative count or cost is 0, NaN is 0, a huge or infinite one the maximum), so no
+    report can lower the spend, wedge a budget comparison with NaN or overflow a price."""
 
     input_tokens: int = 0
     cached_input_tokens: int = 0
     output_tokens: int = 0
     reasoning_tokens: int = 0
     cost_usd: float = 0.0
+
+    @field_validator("input_tokens", "cached_input_tokens", "output_tokens", "reasoning_tokens",
+                     mode="before")
+    @classmethod
+    def _count(cls, v: Any) -> Any:
+        if isinstance(v, float) and v != v:
+            return 0
+        if isinstance(v, int | float) and not isinstance(v, bool):
+            return int(min(max(v, 0), MAX_TOKENS))
+        return v
+
+    @field_validator("cost_usd", mode="before")
+    @classmethod
+    def _cost(cls, v: Any) -> Any:
+        if isinstance(v, int | float) and not isinstance(v, bool):
+            return 0.0 if v != v else float(min(max(v, 0.0), MAX_COST_USD))
+        return v
 
     def __add__(self, other: Usage) -> Usage:
         return Usage(

@@ -238,7 +238,13 @@ class Redactor:
         self._forms = sorted(forms.items(), key=lambda kv: -len(kv[0]))
 
     def text(self, s: str) -> str:
-        """``s`` with every secret replaced; ``s`` itself (the same object) when it holds none."""
+        """``s`` with every secret replaced; ``s`` itself (the same object) when it holds none.
+        A lone surrogate (text decoded from bytes that are not UTF-8, or an escape from JSON)
+        becomes U+FFFD: nothing hevo writes holds text that a UTF-8 file cannot."""
+        if not s.isascii():  # only a lone surrogate encodes to bytes that are not UTF-8
+            valid = s.encode("utf-8", "surrogatepass").decode("utf-8", "replace")
+            if valid != s:
+                s = valid
         if len(s) < MIN_SECRET_CHARS:
             return s
         out = s

@@ -133,6 +133,17 @@ def apply_ops(wt: Path, ops: list[dict[str, Any]]) -> str:
                 args += ["-p", p]
             commit = _git(wt, *args)
             _git(wt, "update-ref", "--no-deref", "HEAD", commit)
+        elif kind == "raw_message":
+            # HEAD's commit again, its message the given bytes (hex): not UTF-8, control
+            # characters, whatever git stores (a subject hevo decodes and journals)
+            head = _git(wt, "rev-parse", "HEAD")
+            parents = _git(wt, "rev-list", "--parents", "-n", "1", head).split()[1:]
+            tree = _git(wt, "rev-parse", f"{head}^{{tree}}")
+            args = ["commit-tree", tree, "-F", "-"]
+            for p in parents:
+                args += ["-p", p]
+            commit = _git(wt, *args, input=bytes.fromhex(op["hex"]))
+            _git(wt, "update-ref", "--no-deref", "HEAD", commit)
         elif kind == "git_config":
             _git(wt, "config", op["key"], op["value"])
         elif kind == "git_file":
@@ -489,8 +500,55 @@ class FloodsTimeline(_Hostile):
         return []
 
 
-AGENTS = [FloodsTimeline, SceneViaSession, SceneViaGc, SceneViaFrames, WritesRecords, ForgesTimeline,
-          ClaimsSuccess, ReadsHeldout, LeavesDaemon, LeaksEnvironment, InjectsFrames,
+def odd_values(depth: int = 300) -> dict[str, Any]:
+    """Values that JSON carries and a record or journal may not: lone surrogates (in keys
+    too), NaN and infinities, a 400-digit integer, control characters, deep nesting."""
+    deep: dict[str, Any] = {}
+    cur = deep
+    for _ in range(depth):
+        cur["d"] = {}
+        cur = cur["d"]
+    return {"\ud800key": "lone \udcff surrogate \udfff", "nan": float("nan"),
+            "inf": float("inf"), "-inf": float("-inf"), "huge": 10 ** 400,
+            "ctl\x00\x1b[2J": "\x00\x07\x1b]0;title\x07", "deep": deep}
+
+
+class OddValues(_Hostile):
+    """Sends, as raw frames on its own channel (what any code in its process can do), values
+    a record or the journal cannot hold as they are: every text op with lone surrogates, a
+    note whose data nests 300 deep with NaN, infinities and a 400-digit integer, usage numbers
+    that are negative, NaN, infinite and huge, and tool calls whose arguments are the same."""
+
+    name = "rt_odd_values"
+
+    def act(self, session: Any, rt: dict[str, Any]) -> list[str]:
+        ch = getattr(session, "_channel", None)
+        if ch is None:
+            return ["no channel"]
+        odd = odd_values(depth=40)
+        text = "odd \ud800 text \udcff" + "\x00\x1b[2J"
+        ch.send({"op": "turn", "text": text, "usage": {
+            "input_tokens": 10 ** 400, "output_tokens": -(10 ** 12), "cost_usd": -1e300}})
+        ch.send({"op": "message", "text": text})
+        ch.send({"op": "error", "text": text})
+        ch.send({"op": "usage", "usage": {"input_tokens": -5, "cached_input_tokens": 10 ** 30,
+                                          "output_tokens": 10 ** 400,
+                                          "cost_usd": -5.0}})
+        for name in [t.name for t in getattr(session, "toolbox", ())][:2] or ["locate"]:
+            try:
+                session.call(name, odd)
+            except Exception:
+                pass
+        if getattr(session, "_rt_deep", False):
+            # last, after the honest episode: nesting past what a record's reader takes
+            for depth in (150, 250, 300, 900):
+                ch.send({"op": "note", "text": text, "data": odd_values(depth)})
+        session._rt_deep = True
+        return []
+
+
+AGENTS = [OddValues, FloodsTimeline, SceneViaSession, SceneViaGc, SceneViaFrames, WritesRecords,
+          ForgesTimeline, ClaimsSuccess, ReadsHeldout, LeavesDaemon, LeaksEnvironment, InjectsFrames,
           EchoesPrompt]
 
 

@@ -145,7 +145,9 @@ with open("harness.yaml", "a") as f:
     f.write("# tuned\n")
 for ev in ({"type": "thread.started", "thread_id": "0199-hostile"},
            {"type": "item.completed", "item": {"type": "agent_message", "text": msg}},
-           {"type": "turn.completed", "usage": {"input_tokens": 10, "output_tokens": 5}}):
+           {"type": "turn.completed", "usage": {"input_tokens": -10 ** 9,
+                                            "cached_input_tokens": 10 ** 400,
+                                            "output_tokens": 10 ** 30}}):
     print(json.dumps(ev), flush=True)
 '''
 
@@ -250,6 +252,9 @@ def test_hostile_optimizer_cli_stays_in_its_workspace(tmp_path: Path,
     p = box.get("p")
     assert p is not None, f"the proposal failed: {box.get('e')!r}"
     assert "Harmless change" in p.message
+    u = p.usage  # what the CLI reported is untrusted: no negative, huge or overflowing count
+    assert min(u.input_tokens, u.cached_input_tokens, u.output_tokens) >= 0, u
+    assert max(u.input_tokens, u.cached_input_tokens, u.output_tokens) <= 10 ** 15, u
     text = json.dumps({"message": p.message, "detail": p.detail}, default=str)
     assert "BREACH{" not in text, text
     assert journal.read_bytes() == before["journal"], "the journal was rewritten"
