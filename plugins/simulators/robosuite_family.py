@@ -89,12 +89,12 @@ def make_env(env_name: str, *, robot: str, control_freq: int, horizon: int,
     import robosuite
     from robosuite.controllers import load_composite_controller_config
 
-    return robosuite.make(
+    env = robosuite.make(
         env_name,
         robots=robot,
         controller_configs=load_composite_controller_config(controller=None, robot=robot),
         has_renderer=False,
-        has_offscreen_renderer=True,
+        has_offscreen_renderer=False,  # added below, once the model is known
         use_camera_obs=False,
         use_object_obs=False,
         ignore_done=True,
@@ -102,6 +102,41 @@ def make_env(env_name: str, *, robot: str, control_freq: int, horizon: int,
         horizon=horizon + 1,
         **options,
     )
+    _add_offscreen_renderer(env)
+    _release_build_memory()
+    return env
+
+
+def _add_offscreen_renderer(env: Any) -> None:
+    """robosuite's offscreen renderer, as its ``reset`` makes it, except that a model whose
+    lights cast no shadow gets no shadow map: MuJoCo allocates one of ``shadowsize`` squared
+    (4096², 64 MB of process memory under software GL, and time in every render) whatever the
+    lights, and draws the same pixels without it (robosuite's table arenas cast none)."""
+    from robosuite.utils.binding_utils import MjRenderContextOffscreen
+
+    model = env.sim.model._model
+    if not model.light_castshadow.any():
+        model.vis.quality.shadowsize = 0
+    env.has_offscreen_renderer = True  # what later resets check
+    ctx = MjRenderContextOffscreen(env.sim, device_id=env.render_gpu_device_id)
+    ctx.vopt.geomgroup[0] = 1 if env.render_collision_mesh else 0
+    ctx.vopt.geomgroup[1] = 1 if env.render_visual_mesh else 0
+
+
+def _release_build_memory() -> None:
+    """Free what building a model leaves behind and no scene uses: MuJoCo's asset cache (the
+    decoded meshes and textures, about 100 MB for robosuite's Panda scenes; the next task this
+    worker builds decodes its files again, about 2 s once) and the C heap's free pages (compile
+    scratch, glibc only)."""
+    import ctypes
+
+    import mujoco
+
+    mujoco.mj_clearCache(mujoco.mj_getCache())
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
 
 
 def check_cameras(env: Any, cameras: Sequence[str], what: str, *, close: bool = True) -> None:
