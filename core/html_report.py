@@ -110,9 +110,7 @@ def discover_runs(paths: Sequence[Path]) -> list[Path]:
         manifest = _read_json(p / "sweep.json")  # `hevo sweep`: its campaigns, in its order
         listed = [p / str(c.get("results_dir")) for c in _list(_dict(manifest).get("campaigns"))
                   if isinstance(c, dict) and c.get("results_dir")]
-        found = [d for d in listed if (d / "journal.jsonl").is_file()] or sorted(
-            {j.parent for pat in ("*/journal.jsonl", "*/*/journal.jsonl", "*/*/*/journal.jsonl")
-             for j in p.glob(pat)})
+        found = [d for d in listed if (d / "journal.jsonl").is_file()] or _runs_below(p)
         if not found:
             raise HevoError(f"{p} is neither a run directory (no journal.jsonl) nor a sweep "
                             "directory (no run directories inside); fix: pass the results_dir "
@@ -126,6 +124,23 @@ def discover_runs(paths: Sequence[Path]) -> list[Path]:
             seen.add(r)
             uniq.append(d)
     return uniq
+
+
+def _runs_below(p: Path) -> list[Path]:
+    """The run directories up to three levels below ``p``, in name order; never one inside
+    another run directory (its exported trees and the optimizer's home are untrusted files: a
+    commit carrying a ``journal.jsonl`` is no run) nor behind a link."""
+    cands = sorted({j.parent for pat in ("*/journal.jsonl", "*/*/journal.jsonl",
+                                         "*/*/*/journal.jsonl") for j in p.glob(pat)})
+    out = []
+    for d in cands:
+        between = [d, *[a for a in d.parents if p in a.parents]]
+        if any(a.is_symlink() for a in between) or (d / "journal.jsonl").is_symlink():
+            continue
+        if any((a / "journal.jsonl").exists() for a in between[1:]):
+            continue  # inside a run directory
+        out.append(d)
+    return out
 
 
 def slug_of(case: str) -> str:
