@@ -23,7 +23,9 @@ the screenshot instead (a model reads the execute's result before it asks for a 
 Memory (``--memory-rollouts N``): N worker processes, each a robosuite environment and the
 interface with a rollout open (pictures taken), all at once on this host; each process's PSS
 (``/proc/PID/smaps_rollup``: private pages plus its share of shared ones) plus the browser's
-(the host's service: its Playwright and Chromium, all N pages), divided by N.
+(the host's service: its Playwright and Chromium, all N pages), divided by N. Each worker is
+measured resting (``--rest-s`` after its last call, as between a model's calls); its PSS right
+after the last call is reported beside it (``worker_pss_mb_right_after_a_call_median``).
 """
 
 from __future__ import annotations
@@ -65,6 +67,23 @@ def _pss(pid: int) -> int:
     except OSError:
         pass
     return 0
+
+
+def _kind(pid: int) -> str:
+    """What a process of the browser service is: Chromium's ``--type=`` (renderer, gpu-process,
+    utility...), ``chromium`` for its browser process, else ``node`` or ``python`` (the
+    service's Playwright driver and the service itself)."""
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            # Chromium rewrites its children's command lines into one space-separated string
+            argv = f.read().decode(errors="replace").replace("\0", " ").split()
+    except OSError:
+        return "gone"
+    for a in argv:
+        if a.startswith("--type="):
+            return a.removeprefix("--type=")
+    exe = argv[0].rsplit("/", 1)[-1]
+    return "chromium" if "chrom" in exe else ("node" if "node" in exe else exe or "?")
 
 
 _OLD: dict[str, Path] = {}
@@ -306,8 +325,10 @@ c.set_target(Pose((p.pos[0] + 0.03, p.pos[1], p.pos[2] - 0.03), p.quat))
 c.screenshot()
 c.execute(max_steps=30)
 c.screenshot("front")
+busy = pss()
+time.sleep(float(cfg["rest_s"]))  # a model's turn: the worker rests between calls
 br = iface._browser
-print(json.dumps({"pid": os.getpid(), "pss_sim": before, "pss": pss(),
+print(json.dumps({"pid": os.getpid(), "pss_sim": before, "pss_busy": busy,
                   "browser_pids": br.pids() if br is not None else []}), flush=True)
 sys.stdin.readline()
 c.close()
@@ -326,8 +347,8 @@ def memory(args: argparse.Namespace, out: dict[str, Any], old: bool) -> None:
         extra = [str(_OLD[args.baseline_rev])]
     env["HEVO_BENCH_PATH"] = json.dumps(extra)
     procs = [subprocess.Popen([sys.executable, "-c", WORKER,
-                               json.dumps({"seed": i, "old_rev": args.baseline_rev if old
-                                           else ""})],
+                               json.dumps({"seed": i, "rest_s": args.rest_s,
+                                           "old_rev": args.baseline_rev if old else ""})],
                               stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env)
              for i in range(n)]
     try:
@@ -341,6 +362,7 @@ def memory(args: argparse.Namespace, out: dict[str, Any], old: bool) -> None:
         # everything is open at once now: measure it all together
         workers = [_pss(i["pid"]) for i in infos]
         sims = [i["pss_sim"] for i in infos]
+        busy = [i["pss_busy"] for i in infos]  # each alone, right after its last call
         if old:  # each worker's own Playwright driver and Chromium, below it
             from hevo.plugins.interfaces._browser_host import descendants
 
@@ -348,15 +370,23 @@ def memory(args: argparse.Namespace, out: dict[str, Any], old: bool) -> None:
         else:  # the host's service, shared by all
             browser_pids = sorted({q for i in infos for q in i["browser_pids"]})
             browser = sum(_pss(q) for q in browser_pids)
+            kinds: dict[str, int] = {}
+            for q in browser_pids:
+                kind = _kind(q)
+                kinds[kind] = kinds.get(kind, 0) + _pss(q)
         total = sum(workers) + browser
         key = "old" if old else "new"
         out.setdefault(key, {})["memory"] = {
             "rollouts": n, "worker_pss_mb_median": round(statistics.median(workers) / 2**20),
             "worker_pss_mb_before_interface_median": round(statistics.median(sims) / 2**20),
+            "worker_pss_mb_right_after_a_call_median": round(statistics.median(busy) / 2**20),
+            "rest_s": args.rest_s,
             "browser_pss_mb_total": round(browser / 2**20),
             "browser_pss_mb_per_rollout": round(browser / n / 2**20),
             "memory_mb_per_rollout": round(total / n / 2**20)}
         if not old:
+            out[key]["memory"]["browser_pss_mb_by_process"] = {
+                k: round(v / 2**20) for k, v in sorted(kinds.items())}
             out["memory_mb_per_rollout"] = round(total / n / 2**20)
     finally:
         for p in procs:
@@ -390,6 +420,9 @@ def main() -> None:
                     help="measure memory with this many concurrent rollouts (new path)")
     ap.add_argument("--memory-old-rollouts", type=int, default=0,
                     help="... and with this many on the old path (a Chromium each)")
+    ap.add_argument("--rest-s", type=float, default=2.0,
+                    help="memory: each worker rests this long after its last call (a model's "
+                         "turn) before it is measured")
     ap.add_argument("--json", type=Path, default=None, help="also write the numbers here")
     args = ap.parse_args()
 

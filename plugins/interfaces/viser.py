@@ -48,7 +48,7 @@ import time
 import weakref
 from collections import deque
 from collections.abc import Iterator, Sequence
-from typing import TYPE_CHECKING, Any, ClassVar, Literal
+from typing import TYPE_CHECKING, Any, ClassVar, Literal, NamedTuple
 
 from hevo.core import Controls, Feedback, HevoError, Image, Interface, PluginConfig, Pose, Scene
 from pydantic import Field, model_validator
@@ -137,9 +137,14 @@ class ViserControls(Controls):
         self.timings: list[dict[str, float]] = []  # one entry per screenshot (benchmarks)
         self.last_camera: vs.CameraPose | None = None
         self._last_size = (self._cfg.width, self._cfg.height)
+        # _dirty and _version change on the rollout thread and are read by the prefetch
+        # thread: both under _state
+        self._state = threading.Lock()
         self._dirty = {"cloud", "target", "robot"}
         self._version = 0  # bumped by every change of the world or the target
-        self._last_shot: tuple[Any, bytes] | None = None
+        # the last picture, its key, and whether the prefetch took it
+        self._last_shot: tuple[Any, bytes, bool] | None = None
+        self._last_fmt: str = self._cfg.image_format
         self._last_live = 0.0
         self._last_live_cloud = 0.0
         self._ended = False
@@ -182,15 +187,19 @@ class ViserControls(Controls):
         self._join_prefetch()
         key = (self._version, cam, w, h, fmt)
         if self._last_shot is not None and self._last_shot[0] == key:
-            # nothing moved since the last picture from this camera: it is this picture
-            data, timing = self._last_shot[1], {"total_ms": 0.0, "ack_ms": 0.0, "seen_ms": 0.0,
-                                                "capture_ms": 0.0, "cached": 1.0}
+            # nothing moved since the last picture from this camera (or since the prefetch
+            # took it): it is this picture
+            data = self._last_shot[1]
+            timing = {"total_ms": 0.0, "ack_ms": 0.0, "seen_ms": 0.0, "capture_ms": 0.0,
+                      "cached": 1.0, "prefetched": float(self._last_shot[2])}
         else:
             data, timing = self._iface._capture(self, cam, w, h, fmt)
-            self._last_shot = (key, data)
+            self._last_shot = (key, data, False)
+        self._iface._trim.poke()
         self.timings.append(timing)
         self.last_camera = cam
         self._last_size = (w, h)
+        self._last_fmt = fmt
         self._shots += 1
         ext = "png" if fmt == "png" else "jpg"
         if cfg.keep_frames > 0:
@@ -203,8 +212,9 @@ class ViserControls(Controls):
 
     # ------------------------------------------------------------------ GUI state
     def _touch(self, *what: str) -> None:
-        self._dirty.update(what)
-        self._version += 1
+        with self._state:
+            self._dirty.update(what)
+            self._version += 1
         if self._iface._watched():
             with self._iface._lock:
                 self._sync()
@@ -230,7 +240,8 @@ class ViserControls(Controls):
             return
         stage = self._iface._stage
         assert stage is not None
-        dirty, self._dirty = self._dirty, set()
+        with self._state:
+            dirty, self._dirty = self._dirty, set()
         if "cloud" in dirty:
             stage.set_cloud(*self.gui_cloud())
         if "target" in dirty:
@@ -241,8 +252,9 @@ class ViserControls(Controls):
     def _on_step(self) -> None:
         """After every control step: feed live viewers (rate-limited); the agent's own page is
         updated lazily, before its next screenshot."""
-        self._dirty.update(("robot", "cloud"))
-        self._version += 1
+        with self._state:
+            self._dirty.update(("robot", "cloud"))
+            self._version += 1
         if not self._iface._watched() or self._cfg.live_hz <= 0:
             return
         now = time.monotonic()
@@ -255,7 +267,8 @@ class ViserControls(Controls):
         hz = self._cfg.live_cloud_hz
         if hz > 0 and now - self._last_live_cloud >= 1.0 / hz:
             self._last_live_cloud = now
-            self._dirty.add("target")
+            with self._state:
+                self._dirty.add("target")
             self._sync()
 
     def _authoritative_target(self) -> Pose | None:
@@ -264,29 +277,34 @@ class ViserControls(Controls):
     # ------------------------------------------------------------------ off the critical path
     def _start_prefetch(self) -> None:
         """After an execute: render the cloud's frames now (this thread owns the simulator's
-        GL context), then fuse them, send them to the GUI and draw the static layer from the
-        last camera on a thread of its own, while the agent reads the execute's result."""
+        GL context) and read the poses, then fuse the frames, send the cloud and the poses to
+        the GUI and take the last view's next picture on a thread of its own, while the agent
+        reads the execute's result."""
         if self._ended or not self._cfg.cloud_prefetch or self._iface._closed:
             return
         self._join_prefetch()
         try:
             fused = self._cam.fused_cloud()  # the renders: the only part that needs the world
-        except Exception as e:
-            self.prefetch_errors.append(f"{type(e).__name__}: {e}")
-            return
-        try:
+            with self._state:
+                version = self._version
+            state = _Poses(version, self._cam.robot_pose(), self._scene.gripper_opening(),
+                           self._cam.target(), self._closed_cmd)
             cam = self.last_camera or self.camera_for(self._cfg.default_view)
         except Exception as e:
             self.prefetch_errors.append(f"{type(e).__name__}: {e}")
             return
-        t = threading.Thread(target=self._prefetch_main, args=(self._cam.epoch, fused, cam),
+        t = threading.Thread(target=self._prefetch_main,
+                             args=(self._cam.epoch, fused, cam, state),
                              name="hevo-viser-prefetch", daemon=True)
         self._prefetch = t
         t.start()
 
     def _prefetch_main(self, epoch: int, fused: tuple[np.ndarray, np.ndarray],
-                       cam: vs.CameraPose) -> None:
-        """Never calls the simulator: the fused cloud and the camera come from the caller."""
+                       cam: vs.CameraPose, state: _Poses) -> None:
+        """Never calls the simulator: the fused cloud, the poses and the camera come from the
+        caller. The picture is kept only while nothing has moved since the caller read them
+        (``state.version``); otherwise only the cloud goes out, and the next screenshot sends
+        the rest and draws."""
         try:
             cloud = self.gui_cloud(fused)  # numpy only
             with self._iface._lock:
@@ -294,12 +312,25 @@ class ViserControls(Controls):
                     return
                 stage = self._iface._stage
                 assert stage is not None
-                if "cloud" in self._dirty:
+                with self._state:
+                    current = self._version == state.version
+                    push = self._dirty & ({"cloud", "target", "robot"} if current else {"cloud"})
+                    self._dirty -= push
+                if "cloud" in push:
                     stage.set_cloud(*cloud)
-                    self._dirty.discard("cloud")
-                self._iface._prepare(self, cam, *self._last_size)
+                if "target" in push:
+                    stage.set_target(state.target, state.closed)
+                if "robot" in push:
+                    stage.set_robot(state.robot, state.opening)
+                w, h = self._last_size
+                fmt = self._last_fmt
+                data = self._iface._prepare(self, cam, w, h, fmt if current else None)
+                if data is not None:
+                    self._last_shot = ((state.version, cam, w, h, fmt), data, True)
         except Exception as e:  # the next screenshot does it again, and reports
             self.prefetch_errors.append(f"{type(e).__name__}: {e}")
+        finally:
+            self._iface._trim.poke()
 
     def _join_prefetch(self) -> None:
         t = self._prefetch
@@ -405,9 +436,16 @@ class ViserInterface(Interface):
         cloud_prefetch: bool = Field(
             default=True,
             description="After an execute, render the cloud's depth frames at once, then fuse "
-                        "them, send them to the GUI and draw the new cloud layer on a thread "
-                        "of its own while the agent reads the result; the next screenshot "
-                        "waits for it if it has not finished.")
+                        "them, send them and the new poses to the GUI and take the picture the "
+                        "last screenshot's view, size and format would take, on a thread of "
+                        "its own while the agent reads the result; the next screenshot waits "
+                        "for it if it has not finished, and is that picture if nothing moved "
+                        "and it asks the same view.")
+        idle_trim_s: float = Field(
+            default=1.0, ge=0.0, le=600.0,
+            description="After this long without a picture or an execute (a model's turn), "
+                        "give the C heap's free pages back to the system: the cloud's and the "
+                        "pictures' buffers leave about 50 MB a rollout there. 0: never.")
         point_size: float = Field(
             default=0.005, gt=0.0, le=0.1,
             description="Side of a drawn point, metres. Software WebGL pays for every pixel "
@@ -537,6 +575,7 @@ class ViserInterface(Interface):
         self._prewarm: threading.Thread | None = None
         self._closed = False
         self._live: Any = None
+        self._trim = _HeapTrim(self.config.idle_trim_s)
         if self.config.prewarm:
             self._prewarm = threading.Thread(target=_prewarm, args=(weakref.ref(self),),
                                              name="hevo-viser-prewarm", daemon=True)
@@ -716,21 +755,25 @@ class ViserInterface(Interface):
         raise RuntimeError(f"screenshot failed: the browser crashed {cfg.restart_tries + 1} "
                            f"times ({last})")
 
-    def _prepare(self, controls: ViserControls, cam: vs.CameraPose, width: int, height: int
-                 ) -> None:
-        """Draw (without reading) what a picture from ``cam`` needs, so that the next one
-        only redraws what moves: the prefetch after an execute calls this, holding the lock.
-        Does nothing without a live page (the next screenshot opens one)."""
+    def _prepare(self, controls: ViserControls, cam: vs.CameraPose, width: int, height: int,
+                 fmt: str | None) -> bytes | None:
+        """Draw what a picture from ``cam`` needs, so that the next one only redraws what
+        moves, and with ``fmt`` take that picture (the bytes; None without ``fmt``): the
+        prefetch after an execute calls this, holding the lock. Does nothing without a live
+        page (the next screenshot opens one)."""
         page = self._page
         if (self.config.capture == "get_render" or page is None or not page.alive
                 or self._agent_id is None):
-            return
+            return None
         client = self._server.get_clients().get(self._agent_id)
         if client is None:
-            return
+            return None
         page.set_size(width, height)
         _point(client, cam)
-        self._draw(page, "png", encode=False)
+        if self.config.capture == "page":  # its pictures are the compositor's, not the draw's
+            fmt = None
+        data, _ = self._draw(page, fmt or "png", encode=fmt is not None)
+        return data if fmt is not None else None
 
     def _get_render(self, client: Any, width: int, height: int, fmt: str
                     ) -> tuple[bytes, dict[str, float]]:
@@ -816,6 +859,7 @@ class ViserInterface(Interface):
                 except Exception:
                     pass
                 self._server = None
+        self._trim.close()
         if self._live is not None:
             from hevo.core import live
 
@@ -840,6 +884,71 @@ class ViserInterface(Interface):
             with contextlib.suppress(Exception):
                 out["browser_pages"] = max(1, int(br.service.status().get("pages", 1)))
         return out
+
+
+class _Poses(NamedTuple):
+    """What the GUI shows besides the cloud, read on the rollout thread after an execute."""
+
+    version: int
+    robot: Pose
+    opening: float
+    target: Pose
+    closed: bool
+
+
+class _HeapTrim:
+    """Gives the C heap's free pages back to the system (glibc's ``malloc_trim``) once nothing
+    has poked it for ``idle_s``: a worker rests between a model's calls, and what a picture or
+    an execute freed would stay in the heap until the next one. One daemon thread, started on
+    the first poke; ``idle_s`` 0 does nothing."""
+
+    def __init__(self, idle_s: float) -> None:
+        self.idle_s = idle_s
+        self.trims = 0  # tests read it
+        self._cv = threading.Condition()
+        self._due: float | None = None
+        self._stopped = False
+        self._thread: threading.Thread | None = None
+
+    def poke(self) -> None:
+        if self.idle_s <= 0:
+            return
+        with self._cv:
+            self._due = time.monotonic() + self.idle_s
+            if self._thread is None and not self._stopped:
+                self._thread = threading.Thread(target=self._main, name="hevo-viser-trim",
+                                                daemon=True)
+                self._thread.start()
+            self._cv.notify()
+
+    def _main(self) -> None:
+        import ctypes
+
+        try:
+            trim = ctypes.CDLL("libc.so.6").malloc_trim
+        except (OSError, AttributeError):
+            return  # not glibc
+        with self._cv:
+            while not self._stopped:
+                if self._due is None:
+                    self._cv.wait()
+                    continue
+                left = self._due - time.monotonic()
+                if left > 0:
+                    self._cv.wait(left)
+                    continue
+                self._due = None
+                self._cv.release()  # a poke meanwhile must not wait for the trim
+                try:
+                    trim(0)
+                finally:
+                    self._cv.acquire()
+                self.trims += 1
+
+    def close(self) -> None:
+        with self._cv:
+            self._stopped = True
+            self._cv.notify()
 
 
 #: A built interface waits this long before it starts its server and browser: one that is

@@ -383,11 +383,42 @@ def test_after_an_execute_the_cloud_is_drawn_off_the_critical_path(iface: ViserI
         assert not c.prefetch_errors, c.prefetch_errors
         assert page_stats(iface)["static"] == before + 1, "the new cloud was not drawn ahead"
         img = decode(c.screenshot("front").data)
-        assert c.timings[-1]["static_draws"] == before + 1, "the picture drew the cloud again"
+        assert c.timings[-1].get("prefetched") == 1.0, "the picture was not taken ahead"
+        assert page_stats(iface)["static"] == before + 1, "the picture drew the cloud again"
+        c._last_shot = None  # the same picture, drawn now
         fresh = decode(c.screenshot("front", format="png").data)
-        assert np.array_equal(img, fresh)
+        assert not c.timings[-1].get("cached")
+        assert np.array_equal(img, fresh), "the picture taken ahead is not the scene's"
+        # a move after the execute: the picture taken ahead is not used
+        c.set_target(Pose((p.pos[0] + 0.02, p.pos[1], p.pos[2]), p.quat))
+        c.execute(max_steps=20)
+        c.set_target(Pose((p.pos[0] - 0.04, p.pos[1], p.pos[2]), p.quat))
+        moved = decode(c.screenshot("front").data)
+        assert not c.timings[-1].get("cached") and not c.prefetch_errors
+        assert not np.array_equal(moved, fresh)
     finally:
         c.close()
+
+
+def test_the_heap_is_trimmed_once_the_worker_rests() -> None:
+    from hevo.plugins.interfaces.viser import _HeapTrim
+
+    off = _HeapTrim(0.0)
+    off.poke()
+    assert off._thread is None
+    t = _HeapTrim(0.01)
+    try:
+        t.poke()
+        deadline = time.monotonic() + 30
+        while t.trims == 0 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert t.trims == 1
+        t.poke()
+        while t.trims == 1 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert t.trims == 2, "a second rest, a second trim"
+    finally:
+        t.close()
 
 
 # --------------------------------------------------------------------------- harness tools
