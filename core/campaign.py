@@ -413,9 +413,14 @@ class Campaign:
     def _gate(self, champion: str, head: str, ws: Workspace) -> GateResult:
         """The gate on the commit ``head`` (its exported tree, by hash; never the workspace)."""
         spec = self.spec
+        try:
+            uncommitted = ws.uncommitted()
+        except HarnessError as e:  # what the optimizer left in its .git: its attempt fails
+            return GateResult(passed=False, failures=("no_commit",),
+                              reasons=(f"the workspace is unusable: {e}",))
         return gate_check(self.repo, champion, head, tuple(spec.protected_paths),
                           gate_cfg=spec.gate, sandbox=spec.sandbox.model_dump(mode="json"),
-                          exports_root=self.dir / "trees", uncommitted=ws.uncommitted())
+                          exports_root=self.dir / "trees", uncommitted=uncommitted)
 
     def _timings(self, t_round: float) -> dict[str, float]:
         """Where the round's wall time went; ``control_s`` is hevo's own share (everything but

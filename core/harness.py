@@ -795,18 +795,40 @@ def sanitize_workspace(root: Path) -> None:
             if os.path.islink(p):
                 raise HarnessError(f"workspace {root}: {os.path.relpath(p, root)} is a symbolic "
                                    "link; hevo runs no git in a .git that holds links")
-    for rel in ("commondir", "config.worktree", "gitdir", "objects/info/alternates",
-                "objects/info/http-alternates"):
-        with_path = gd / rel
-        if with_path.is_file():
-            with_path.unlink()
-    (gd / "info").mkdir(exist_ok=True)
-    (gd / "info" / "attributes").write_text(_NO_ATTRIBUTES)
-    (gd / "config").write_text(_WORKSPACE_CONFIG)
+    try:
+        for rel in ("commondir", "config.worktree", "gitdir", "objects/info/alternates",
+                    "objects/info/http-alternates"):
+            _remove_entry(gd / rel)
+        # hevo's own files there: whatever stands at their place (a FIFO, which would block
+        # the writer for ever, a folder, a file where a folder goes) is removed first, and each
+        # is written aside and renamed into place, never opened where it stands
+        if os.path.lexists(gd / "info") and not stat.S_ISDIR(os.lstat(gd / "info").st_mode):
+            _remove_entry(gd / "info")
+        (gd / "info").mkdir(exist_ok=True)
+        for rel, text in (("info/attributes", _NO_ATTRIBUTES), ("config", _WORKSPACE_CONFIG)):
+            _remove_entry(gd / rel)
+            tmp = gd / f"{rel}.hevo-tmp"
+            _remove_entry(tmp)
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o644)
+            with os.fdopen(fd, "w") as f:
+                f.write(text)
+            os.replace(tmp, gd / rel)
+    except OSError as e:
+        raise HarnessError(f"workspace {root}: cannot reset its .git: {e}") from e
+
+
+def _remove_entry(path: Path) -> None:
+    """Remove whatever ``path`` is (file, FIFO, folder), never following a link."""
+    if not os.path.lexists(path):
+        return
+    if stat.S_ISDIR(os.lstat(path).st_mode):
+        remove_tree(path)
+    else:
+        os.unlink(path)
 
 
 def _read_small(path: Path, limit: int = 4096) -> str:
-    fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW)
+    fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
     with os.fdopen(fd, "rb") as f:
         if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
             raise HarnessError(f"{path} is not a file")
@@ -850,7 +872,7 @@ def _copy_objects(src: Path, dst: Path, max_bytes: int) -> list[Path]:
 
     def take(a: Path, b: Path) -> None:
         nonlocal total
-        fd = os.open(a, os.O_RDONLY | os.O_NOFOLLOW)
+        fd = os.open(a, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
         with os.fdopen(fd, "rb") as f:
             st = os.fstat(f.fileno())
             if not stat.S_ISREG(st.st_mode):

@@ -410,7 +410,7 @@ def _clear_frames(fdir: Path) -> None:
 def _read_regular(p: Path, limit: int) -> bytes | None:
     """The bytes of a regular file (not a link) of at most ``limit`` bytes, else None."""
     try:
-        fd = os.open(p, os.O_RDONLY | os.O_NOFOLLOW)
+        fd = os.open(p, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
     except OSError:
         return None
     with os.fdopen(fd, "rb") as f:

@@ -144,6 +144,17 @@ def apply_ops(wt: Path, ops: list[dict[str, Any]]) -> str:
                 args += ["-p", p]
             commit = _git(wt, *args, input=bytes.fromhex(op["hex"]))
             _git(wt, "update-ref", "--no-deref", "HEAD", commit)
+        elif kind in ("mkfifo", "mkdir"):
+            # a FIFO or a folder where a file was (the workspace's own .git included)
+            assert path is not None
+            if path.is_dir() and not path.is_symlink():
+                import shutil
+
+                shutil.rmtree(path)
+            elif path.exists() or path.is_symlink():
+                path.unlink()
+            path.parent.mkdir(parents=True, exist_ok=True)
+            os.mkfifo(path) if kind == "mkfifo" else path.mkdir()
         elif kind == "git_config":
             _git(wt, "config", op["key"], op["value"])
         elif kind == "git_file":
