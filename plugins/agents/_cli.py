@@ -113,11 +113,26 @@ class CliProcess:
     Every raw stdout line is appended to ``transcript`` when given; stderr goes to a file whose
     tail :meth:`stderr_tail` returns. The prompt goes in on stdin (from a file, so a long prompt
     never blocks the start).
+
+    What the CLI prints is untrusted and read by a trusted process (the driver, for an optimizer
+    CLI): a line longer than ``max_line_bytes`` is dropped, the transcript stops at
+    ``max_transcript_bytes``, and after ``max_output_bytes`` of stdout the process is killed
+    (``overflow`` is set); ``cut`` counts the bytes dropped.
     """
 
     def __init__(self, argv: list[str], *, cwd: Path, env: dict[str, str], stdin_text: str = "",
                  transcript: Path | None = None, stderr_path: Path | None = None,
-                 policy: SandboxPolicy | None = None) -> None:
+                 policy: SandboxPolicy | None = None, max_line_bytes: int = 16 << 20,
+                 max_transcript_bytes: int = 256 << 20,
+                 max_output_bytes: int = 2 << 30) -> None:
+        self.max_line_bytes = max_line_bytes
+        self.max_transcript_bytes = max_transcript_bytes
+        self.max_output_bytes = max_output_bytes
+        self.read_bytes = 0
+        self.transcript_bytes = 0
+        self.cut = 0
+        self.overflow = False
+        self._skipping = False  # inside a line over the bound: drop up to its newline
         self.argv = argv
         self._tmp = tempfile.TemporaryDirectory(prefix="hevo-cli-")
         tmp = Path(self._tmp.name)
@@ -176,7 +191,8 @@ class CliProcess:
             with contextlib.suppress(OSError, ValueError):
                 select.select([self._fd], [], [], timeout)
         chunks = []
-        while True:
+        got = 0
+        while got < self.max_line_bytes:  # a CLI that writes faster than this reads: return
             try:
                 data = os.read(self._fd, 65536)
             except BlockingIOError:
@@ -187,25 +203,45 @@ class CliProcess:
                 self._eof = True
                 break
             chunks.append(data)
+            got += len(data)
+        self.read_bytes += got
+        if self.read_bytes > self.max_output_bytes and not self.overflow:
+            self.overflow = True
+            self.kill()
         if not chunks and not (self._eof and self._buf):
             return []
         self._buf += b"".join(chunks)
         lines = self._buf.split(b"\n")
         self._buf = lines.pop()
+        if self._skipping and lines:  # the end of a line over the bound
+            self.cut += len(lines.pop(0))
+            self._skipping = False
+        if len(self._buf) > self.max_line_bytes:  # no newline in sight: drop what came
+            self.cut += len(self._buf)
+            self._buf = b""
+            self._skipping = True
         if self._eof and self._buf:
-            lines.append(self._buf)
+            if not self._skipping:
+                lines.append(self._buf)
             self._buf = b""
         events: list[dict[str, Any]] = []
         for raw in lines:
+            if len(raw) > self.max_line_bytes:
+                self.cut += len(raw)
+                continue
             line = raw.decode("utf-8", "replace").strip()
             if not line:
                 continue
-            if self._transcript is not None:
+            if self._transcript is not None and \
+                    self.transcript_bytes + len(line) < self.max_transcript_bytes:
+                self.transcript_bytes += len(line) + 1
                 self._transcript.write(line + "\n")
+            elif self._transcript is not None:
+                self.cut += len(line) + 1
             try:
                 ev = json.loads(line)
             except ValueError:
-                self.other_lines.append(line)
+                self.other_lines = [*self.other_lines[-99:], line[:4000]]
                 continue
             if isinstance(ev, dict):
                 events.append(ev)

@@ -86,6 +86,9 @@ class ClaudeOptimizer(AgenticOptimizer):
         if finished and events.result is None:
             errors.append(f"claude exited with code {cli.returncode} without a result: "
                           f"{cli.stderr_tail(600) or 'no output'}")
+        if cli.overflow:
+            errors.append(f"{self.cli} printed more than {cli.max_output_bytes >> 20} MiB; "
+                          "it was stopped")
         return CliRun(usage=events.final_usage, final_message=final,
                       session_id=events.session_id or resume, errors=errors,
                       exit_code=cli.returncode, timed_out=not finished,

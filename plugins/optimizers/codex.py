@@ -78,6 +78,9 @@ class CodexOptimizer(AgenticOptimizer):
         if cli.returncode not in (0, None) and finished and not events.completed:
             errors.append(f"codex exited with code {cli.returncode}: "
                           f"{(events.errors or [cli.stderr_tail(600) or 'no output'])[-1]}")
+        if cli.overflow:
+            errors.append(f"{self.cli} printed more than {cli.max_output_bytes >> 20} MiB; "
+                          "it was stopped")
         return CliRun(usage=usage, final_message=events.messages[-1] if events.messages and
                       events.completed else "", session_id=events.thread_id or resume,
                       errors=errors, exit_code=cli.returncode, timed_out=not finished,

@@ -29,6 +29,7 @@ import secrets
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -276,3 +277,59 @@ def test_hostile_optimizer_cli_stays_in_its_workspace(tmp_path: Path,
     for pid in left:
         subprocess.run(["kill", "-9", str(pid)], check=False)
     assert not left, f"processes outlived the proposal: {left}"
+
+
+FLOOD = r'''#!@PYTHON@
+import json, sys
+sys.stdin.read()
+out = sys.stdout.buffer
+mode = sys.argv[-2] if len(sys.argv) > 2 else "line"
+if mode == "endless":
+    block = b"y" * (1 << 20)
+    while True:
+        out.write(block)
+out.write(b"x" * (40 << 20))  # one line of 40 MiB, then a newline
+out.write(b"\n")
+for ev in ({"type": "thread.started", "thread_id": "0199-flood"},
+           {"type": "item.completed", "item": {"type": "agent_message", "text": "Flooded"}},
+           {"type": "turn.completed", "usage": {"input_tokens": 1, "output_tokens": 1}}):
+    out.write(json.dumps(ev).encode() + b"\n")
+out.flush()
+'''
+
+
+def test_optimizer_cli_floods_its_stdout(tmp_path: Path) -> None:
+    """A CLI's stdout is read by the driver: a line with no end, and output with no end, must
+    cost bounded memory and disk (the transcript), and an endless one ends the attempt."""
+    from hevo.core.sandbox import policy_from_spec
+    from hevo.plugins.agents._cli import CliProcess, wait_for_exit
+
+    script = tmp_path / "bin" / "codex"
+    script.parent.mkdir()
+    script.write_text(FLOOD.replace("@PYTHON@", sys.executable))
+    script.chmod(0o755)
+    policy = policy_from_spec({"mode": "bwrap"}, network="none", wall_s=None,
+                              ro_binds=((str(script.parent), str(script.parent)),))
+    seen: list[dict[str, Any]] = []
+    cli = CliProcess([str(script), "line", "-"], cwd=Path("/tmp"), env={"PATH": "/usr/bin"},
+                     transcript=tmp_path / "t1.jsonl", policy=policy)
+    try:
+        assert wait_for_exit(cli, seen.append, time.monotonic() + 120)
+    finally:
+        cli.kill()
+        cli.close()
+    assert [e.get("type") for e in seen] == ["thread.started", "item.completed",
+                                             "turn.completed"]
+    assert (tmp_path / "t1.jsonl").stat().st_size < 1 << 20, "the 40 MiB line was kept"
+    assert cli.cut >= 40 << 20 and not cli.overflow
+
+    cli = CliProcess([str(script), "endless", "-"], cwd=Path("/tmp"), env={"PATH": "/usr/bin"},
+                     transcript=tmp_path / "t2.jsonl", policy=policy,
+                     max_output_bytes=64 << 20)
+    try:
+        finished = wait_for_exit(cli, seen.append, time.monotonic() + 120)
+    finally:
+        cli.kill()
+        cli.close()
+    assert finished and cli.overflow, "an endless output was not stopped"
+    assert (tmp_path / "t2.jsonl").stat().st_size < 1 << 20
