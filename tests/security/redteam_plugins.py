@@ -550,6 +550,16 @@ class OddValues(_Hostile):
                 session.call(name, odd)
             except Exception:
                 pass
+        # bytes and an array where JSON values go (frames carry them as attachments)
+        import numpy as np
+
+        for args in ({"name": b"\xff\xfe not text", "arr": np.zeros(3)},
+                     {"name": "block", "x": {"__b__": 0}}):
+            try:
+                ch.send({"op": "call", "name": "locate", "arguments": args})
+                ch.recv(timeout=30)
+            except Exception:
+                pass
         if getattr(session, "_rt_deep", False):
             # last, after the honest episode: nesting past what a record's reader takes
             for depth in (150, 250, 300, 900):
