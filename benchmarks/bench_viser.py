@@ -45,8 +45,8 @@ from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
-OLD_FILES = ("__init__.py", "_browser.py", "_geometry.py", "_viser_scene.py", "camera.py",
-             "viser.py")
+OLD_FILES = ("__init__.py", "_browser.py", "_browser_host.py", "_geometry.py", "_viser_scene.py",
+             "camera.py", "viser.py")
 
 
 def _pct(xs: list[float], q: float) -> float:
@@ -96,10 +96,10 @@ def old_interface_module(rev: str) -> Any:
         pkg = Path(tempfile.mkdtemp(prefix="hevo-old-viser-")) / "hevo_old_viser"
         pkg.mkdir()
         for name in OLD_FILES:
-            src = subprocess.run(["git", "-C", str(ROOT), "show",
-                                  f"{rev}:plugins/interfaces/{name}"],
-                                 capture_output=True, check=True).stdout
-            (pkg / name).write_bytes(src)
+            got = subprocess.run(["git", "-C", str(ROOT), "show",
+                                  f"{rev}:plugins/interfaces/{name}"], capture_output=True)
+            if got.returncode == 0:  # a file the revision lacks is not needed by it
+                (pkg / name).write_bytes(got.stdout)
         _OLD[rev] = pkg.parent
         sys.path.insert(0, str(pkg.parent))
     return importlib.import_module("hevo_old_viser.viser")
@@ -260,18 +260,22 @@ def latency(args: argparse.Namespace, out: dict[str, Any]) -> None:
     arms.append(Arm("new", ViserInterface(new_cfg), sim(), case, args.width, args.height))
     if args.baseline_rev:
         old = old_interface_module(args.baseline_rev)
-        # as the old benchmark ran it: perception renders big enough for the asked points
-        control = old.CameraInterface.Config(cloud_width=480, cloud_height=360)
+        # as the old benchmark ran it (by default): perception renders big enough for the
+        # asked points
+        cw, ch = (int(v) for v in args.baseline_cloud.split("x"))
+        control = old.CameraInterface.Config(cloud_width=cw, cloud_height=ch)
         old_cfg = old.ViserInterface.Config(width=args.width, height=args.height,
                                             points=args.points, image_format=args.format,
                                             control=control)
         arms.append(Arm("old", old.ViserInterface(old_cfg), sim(), case, args.width,
                         args.height))
-        # and the new one with the old perception size too, so that the two differ in the
-        # interface alone
-        cfg2 = new_cfg.model_copy(update={"control": CameraInterface.Config(
-            cloud_width=480, cloud_height=360)})
-        arms.append(Arm("new_480", ViserInterface(cfg2), sim(), case, args.width, args.height))
+        if (cw, ch) != (new_cfg.control.cloud_width, new_cfg.control.cloud_height):
+            # and the new one with the old perception size too, so that the two differ in the
+            # interface alone
+            cfg2 = new_cfg.model_copy(update={"control": CameraInterface.Config(
+                cloud_width=cw, cloud_height=ch)})
+            arms.append(Arm(f"new_{cw}", ViserInterface(cfg2), sim(), case, args.width,
+                            args.height))
     plan = ["move", "move", "execute", "move", "move", "execute_think"]
     for i in range(args.shots):
         kind = plan[i % len(plan)]
@@ -416,6 +420,9 @@ def main() -> None:
                     help="pause a model's turn leaves (see the module's docstring)")
     ap.add_argument("--baseline-rev", default="15bf8bd^",
                     help="git revision of the old path ('' to skip it)")
+    ap.add_argument("--baseline-cloud", default="480x360",
+                    help="the old path's perception renders, WxH (the old benchmark's size; "
+                         "give the new default, 320x240, to compare like with like)")
     ap.add_argument("--memory-rollouts", type=int, default=0,
                     help="measure memory with this many concurrent rollouts (new path)")
     ap.add_argument("--memory-old-rollouts", type=int, default=0,

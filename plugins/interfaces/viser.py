@@ -24,9 +24,11 @@ after the update), never after a fixed sleep. A crashed page or browser is repla
 screenshot taken again; if that fails too the tool call gets an error, never a hang.
 
 After an ``execute`` the point cloud's depth renders run at once (on the calling thread: a
-simulator's GL context belongs to it) and the rest, fusing the cloud, sending it to the GUI and
-drawing the new static layer, runs on a thread of its own while the agent reads the result
-(``cloud_prefetch``); the next screenshot waits for it if it has not finished.
+simulator's GL context belongs to it) and the rest, fusing the cloud, sending it and the new
+poses to the GUI, drawing the new static layer and taking the last view's next picture, runs on
+a thread of its own while the agent reads the result (``cloud_prefetch``); the next screenshot
+waits for it if it has not finished, and is that picture if nothing moved since. After
+``idle_trim_s`` without a call the C heap's free pages go back to the system.
 
 Live view: the same server serves any number of viewers (``live_url``); with ``HEVO_LIVE_DIR``
 set (``hevo run --live``, ``hevo try``) the URL is announced through :mod:`hevo.core.live`.
