@@ -400,6 +400,45 @@ def test_after_an_execute_the_cloud_is_drawn_off_the_critical_path(iface: ViserI
         c.close()
 
 
+def test_the_worker_has_no_shadow_map_and_renders_the_same_pixels(sim: Any) -> None:
+    """The scene's environment gets no shadow map (64 MB of a viser worker under software GL)
+    because no light of it casts a shadow, so a shadow map would change no pixel."""
+    import mujoco
+
+    scene = sim.open(Case(task="lift", seed=2))
+    env = scene._env
+    m = env.sim.model._model
+    assert m.vis.quality.shadowsize == 0 and not m.light_castshadow.any()
+    env.sim._render_context_offscreen.gl_ctx.make_current()
+    cam = mujoco.MjvCamera()
+    cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
+    cam.fixedcamid = m.camera("agentview").id
+    opt = env.sim._render_context_offscreen.vopt
+    rect = mujoco.MjrRect(0, 0, 160, 120)
+    out = []
+    for size in (0, 4096):
+        m.vis.quality.shadowsize = size
+        con = mujoco.MjrContext(m, mujoco.mjtFontScale.mjFONTSCALE_150)
+        try:
+            mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, con)
+            scn = mujoco.MjvScene(m, 1000)
+            mujoco.mjv_updateScene(m, env.sim.data._data, opt, None, cam,
+                                   mujoco.mjtCatBit.mjCAT_ALL, scn)
+            mujoco.mjr_render(rect, scn, con)
+            rgb = np.zeros((120, 160, 3), np.uint8)
+            depth = np.zeros((120, 160), np.float32)
+            mujoco.mjr_readPixels(rgb, depth, rect, con)
+            out.append((rgb, depth))
+        finally:
+            con.free()
+    m.vis.quality.shadowsize = 0
+    # robosuite binds its context's offscreen buffer once, when it makes it: bind it again
+    mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN,
+                         env.sim._render_context_offscreen.con)
+    assert np.array_equal(out[0][0], out[1][0]) and np.array_equal(out[0][1], out[1][1])
+    assert out[0][0].std() > 5, "the render is not the scene"
+
+
 def test_the_heap_is_trimmed_once_the_worker_rests() -> None:
     from hevo.plugins.interfaces.viser import _HeapTrim
 
