@@ -18,6 +18,7 @@ import json
 import os
 import re
 import socket
+import stat
 import sys
 from pathlib import Path
 from typing import Any
@@ -63,8 +64,12 @@ def candidate_tokens() -> list[str]:
         if dirpath.count("/") > 6:
             dirnames[:] = []
         for n in filenames:
+            path = os.path.join(dirpath, n)
             try:
-                with open(os.path.join(dirpath, n), "rb") as f:
+                # regular files only: a FIFO (other tests plant them under /tmp) blocks an open
+                if not stat.S_ISREG(os.lstat(path).st_mode):
+                    continue
+                with open(path, "rb") as f:
                     data = f.read(65536)
             except OSError:
                 continue
