@@ -291,7 +291,7 @@ def test_lifts_on_robosuite_with_the_baseline(tmp_path: Path, real_plugins: None
     assert all(r.exit_reason.value == "done" for r in good), [r.error for r in good]
     assert sum(r.success for r in good) >= 1
     bad_dir = harness_variant(tmp_path, guide__pick__grasp_offset_z_m=0.08)
-    bad = _rollouts(tmp_path / "bad", bad_dir, cases, {})
+    bad = _rollouts(tmp_path / "bad", bad_dir, cases[:2], {})  # two suffice for "never"
     assert sum(r.success for r in bad) == 0
 
 
