@@ -337,12 +337,14 @@ def _pip_install(src: Path, target: Path) -> None:
     cmd = [sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-compile",
            "--disable-pip-version-check", "--target", str(target), str(src)]
     try:
-        import setuptools  # noqa: F401
-        import wheel  # type: ignore[import-not-found]  # noqa: F401
+        import setuptools
 
+        # setuptools 70.1+ builds wheels itself; older ones need the wheel package
+        if tuple(int(x) for x in setuptools.__version__.split(".")[:2]) < (70, 1):
+            import wheel  # type: ignore[import-not-found]  # noqa: F401
         cmd.insert(4, "--no-build-isolation")  # build offline with what is installed
-    except ImportError:
-        pass  # pip fetches setuptools for the build from the package index
+    except (ImportError, ValueError):
+        pass  # pip fetches setuptools for the build from the package index (~30 s on CI)
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     if res.returncode != 0:
         if "No matching distribution" in res.stderr or "Could not find a version" in res.stderr:
