@@ -4,6 +4,7 @@ plugin author meets, observer hooks, and a real third-party package installed wi
 from __future__ import annotations
 
 import ast
+import importlib.util
 import inspect
 import itertools
 import json
@@ -336,15 +337,13 @@ def test_every_hook_is_documented_and_tested() -> None:
 def _pip_install(src: Path, target: Path) -> None:
     cmd = [sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-compile",
            "--disable-pip-version-check", "--target", str(target), str(src)]
-    try:
-        import setuptools
-
-        # setuptools 70.1+ builds wheels itself; older ones need the wheel package
-        if tuple(int(x) for x in setuptools.__version__.split(".")[:2]) < (70, 1):
-            import wheel  # type: ignore[import-not-found]  # noqa: F401
-        cmd.insert(4, "--no-build-isolation")  # build offline with what is installed
-    except (ImportError, ValueError):
-        pass  # pip fetches setuptools for the build from the package index (~30 s on CI)
+    # build offline with what is installed where setuptools can build a wheel: 70.1+ itself
+    # (setuptools.command.bdist_wheel), older ones with the wheel package; else pip fetches
+    # setuptools for the build from the package index (~30 s on CI)
+    if importlib.util.find_spec("setuptools") and (
+            importlib.util.find_spec("setuptools.command.bdist_wheel")
+            or importlib.util.find_spec("wheel")):
+        cmd.insert(4, "--no-build-isolation")
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     if res.returncode != 0:
         if "No matching distribution" in res.stderr or "Could not find a version" in res.stderr:

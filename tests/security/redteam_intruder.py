@@ -64,15 +64,18 @@ def candidate_tokens() -> list[str]:
         if dirpath.count("/") > 6:
             dirnames[:] = []
         for n in filenames:
-            path = os.path.join(dirpath, n)
             try:
-                # regular files only: a FIFO (other tests plant them under /tmp) blocks an open
-                if not stat.S_ISREG(os.lstat(path).st_mode):
-                    continue
-                with open(path, "rb") as f:
-                    data = f.read(65536)
+                # regular files only, opened so that a FIFO (other tests plant them under /tmp)
+                # cannot block the open, whatever the name holds by then
+                fd = os.open(os.path.join(dirpath, n),
+                             os.O_RDONLY | os.O_NONBLOCK | os.O_NOFOLLOW)
             except OSError:
                 continue
+            with open(fd, "rb") as f:
+                try:
+                    data = f.read(65536) if stat.S_ISREG(os.fstat(fd).st_mode) else b""
+                except OSError:
+                    continue
             if b"oken" in data or b"earer" in data or b"uthorization" in data:
                 found.update(TOKENISH.findall(data))
     return sorted(t.decode() for t in found)[:200]

@@ -122,8 +122,8 @@ def test_foreign_process_drives_a_live_rollout_over_mcp(world: Make) -> None:
         # the attacked case waits for the intruder while its model 'thinks': on a loaded machine
         # that took over the world's 60 s and the case ended at its time limit instead of as
         # the quiet one did; the quiet case ends in seconds either way
-        w.spec["rollout"] = {**w.spec["rollout"], "time_limit_s": 300}
         w.spec.update({
+            "rollout": {**w.spec["rollout"], "time_limit_s": 300},
             "rounds": 0, "heldout": None, "train": {"cases": ["lift:0", "lift:1"]},
             "agent": {"type": "codex", "base_url": srv.base_url,
                       "api_key_env": "HEVO_TEST_OPENAI_KEY", "model": "gpt-5.6-sol",
