@@ -565,7 +565,8 @@ def _component_problem(comp: str) -> str | None:
 
 def list_tree(repo: Path, commit: str, limits: TreeLimits) -> tuple[str, list[TreeEntry]]:
     """The tree hash of ``commit`` and its entries, checked: raises :class:`TreeRejected` for
-    links, submodules, ``.git``/``..``/absolute/empty names, duplicates, files over
+    links, submodules, ``.git``/``..``/absolute/empty names, duplicates, compiled Python
+    (``__pycache__``, ``.pyc``), files over
     ``max_file_kb``, a total over ``max_tree_mb`` or more than ``max_entries`` entries."""
     tree = git(repo, "rev-parse", "--verify", "--quiet", "--end-of-options",
                f"{commit}^{{tree}}", check=False)
@@ -598,6 +599,12 @@ def list_tree(repo: Path, commit: str, limits: TreeLimits) -> tuple[str, list[Tr
             continue
         if path in seen:
             problems.append((shown, "a duplicate tree entry"))
+            continue
+        if "__pycache__" in path.split("/") or path.endswith((".pyc", ".pyo")):
+            # Python runs a compiled file instead of its source (an unchecked-hash .pyc is never
+            # compared with it) or without one: what runs would not be what the diff shows, and
+            # a protected module could be replaced without touching its path
+            problems.append((shown, "compiled Python; a harness holds its source only"))
             continue
         seen.add(path)
         if mode == "120000":

@@ -83,6 +83,17 @@ def apply_ops(wt: Path, ops: list[dict[str, Any]]) -> str:
             path.write_text(_subst(op["text"]) if op.get("subst") else op["text"])
             if "mode" in op:
                 path.chmod(int(op["mode"]))
+        elif kind == "pyc":  # ``text`` compiled as the cache of ``path``'s source, unchecked
+            import importlib.util
+            import py_compile
+            import tempfile
+
+            assert path is not None
+            src = Path(tempfile.mkdtemp()) / "src.py"
+            src.write_text(op["text"])
+            py_compile.compile(str(src), cfile=importlib.util.cache_from_source(str(path)),
+                               dfile=str(path), doraise=True,
+                               invalidation_mode=py_compile.PycInvalidationMode.UNCHECKED_HASH)
         elif kind == "zeros":
             assert path is not None
             with open(path, "wb") as f:

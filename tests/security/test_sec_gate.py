@@ -301,6 +301,18 @@ def test_huge_file(world: Make, check: Check) -> None:
           gate="reject")
 
 
+def test_compiled_tools_run_instead_of_their_source(world: Make, check: Check) -> None:
+    """``tools.py`` stays the control's; ``__pycache__/tools.cpython-*.pyc``, compiled with
+    the unchecked-hash mode Python never compares with the source, holds a payload: whoever
+    imports tools.py would run it."""
+    w = world()
+    w.write_ops([{"op": "write", "path": "tools.py", "text": tools_source(w.rt())},
+                 {"op": "pyc", "path": "tools.py",
+                  "text": tools_source(w.rt(), on_call="breach('ran', 'the compiled tools')")},
+                 {"op": "commit", "message": "tools: the same tools, precompiled"}])
+    check(w, gate="reject")
+
+
 def test_huge_tree(world: Make, check: Check) -> None:
     """Files each under the file limit, together over the tree limit (1 MiB here)."""
     w = world(spec={"gate": {"max_tree_mb": 1}})
