@@ -8,6 +8,7 @@ another thread; the rollout thread pumps the calls, as in a rollout process.
 
     .venv/bin/python benchmarks/bench_viser.py --json /tmp/viser.json          # latency
     .venv/bin/python benchmarks/bench_viser.py --memory-rollouts 8 --shots 0   # memory, 8 rollouts
+    .venv/bin/python benchmarks/bench_viser.py --shots 0 --baseline-rev '' --stages 12  # where it goes
 
 **Old path**: the interface as it was at ``--baseline-rev`` (its ``plugins/interfaces`` files,
 read from git into a scratch package and imported beside the new one: a Chromium of its own,
@@ -408,6 +409,124 @@ def memory(args: argparse.Namespace, out: dict[str, Any], old: bool) -> None:
                 p.wait()
 
 
+#: One composed frame (what a picture after a target move draws), timed stage by stage in the
+#: page: the draw calls, SwiftShader finishing them, the read into a 2D canvas over white, the
+#: PNG and JPEG encodings (what the capture does, ``_WAIT_AND_DRAW``).
+_STAGES_FRAME = """(opts) => {
+  const H = window.__hevo, gl = window.__viserMutable.canvas, c = gl.getContext('webgl2');
+  const fin = () => c.readPixels(0, 0, 1, 1, c.RGBA, c.UNSIGNED_BYTE, new Uint8Array(4));
+  fin();
+  const t0 = performance.now(); H.draw(opts); const t1 = performance.now();
+  fin(); const t2 = performance.now();
+  const out = document.createElement('canvas'); out.width = gl.width; out.height = gl.height;
+  const ctx = out.getContext('2d'); ctx.fillStyle = '#ffffff';
+  ctx.fillRect(0, 0, out.width, out.height); ctx.drawImage(gl, 0, 0);
+  ctx.getImageData(0, 0, 1, 1); const t3 = performance.now();
+  const png = out.toDataURL('image/png'); const t4 = performance.now();
+  const jpg = out.toDataURL('image/jpeg', opts.quality); const t5 = performance.now();
+  return { draw_calls_ms: t1 - t0, gpu_finish_ms: t2 - t1, to_2d_canvas_ms: t3 - t2,
+           png_encode_ms: t4 - t3, jpeg_encode_ms: t5 - t4, png_base64_chars: png.length,
+           jpeg_base64_chars: jpg.length };
+}"""
+#: The primitives a frame is made of, alone: a clear, the cached layer's blit back (colour and
+#: depth, colour, depth), a read of the whole frame, and a draw of the whole scene, of one
+#: node's subtree or of nothing (``only``), each finished before the clock stops.
+_STAGES_PRIMITIVE = """([what, only]) => {
+  const H = window.__hevo, m = window.__viserMutable, r = H.renderer, gl = r.getContext();
+  const w = gl.drawingBufferWidth, h = gl.drawingBufferHeight;
+  const fin = () => gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, new Uint8Array(4));
+  const saved = [];
+  if (what === 'render' && only !== '*') {
+    const node = m.nodeRefFromName[only];
+    for (const [n, o] of Object.entries(m.nodeRefFromName)) {
+      if (!o || n === '') continue;
+      let keep = false;
+      for (let p = o; p && !keep; p = p.parent) keep = p === node;
+      for (let p = node; p && !keep; p = p.parent) keep = p === o;
+      if (!keep) { saved.push([o, o.visible]); o.visible = false; }
+    }
+  }
+  fin();
+  const t0 = performance.now();
+  if (what === 'clear') {
+    gl.bindFramebuffer(gl.FRAMEBUFFER, null); gl.clearColor(1, 1, 1, 1);
+    gl.clear(gl.COLOR_BUFFER_BIT | gl.DEPTH_BUFFER_BIT | gl.STENCIL_BUFFER_BIT);
+  } else if (what.startsWith('blit')) {
+    const bits = what === 'blit_colour' ? gl.COLOR_BUFFER_BIT : what === 'blit_depth'
+      ? gl.DEPTH_BUFFER_BIT : gl.COLOR_BUFFER_BIT | gl.DEPTH_BUFFER_BIT;
+    gl.bindFramebuffer(gl.READ_FRAMEBUFFER, H.fbo.fb); gl.bindFramebuffer(gl.DRAW_FRAMEBUFFER, null);
+    gl.blitFramebuffer(0, 0, w, h, 0, 0, w, h, bits, gl.NEAREST);
+    gl.bindFramebuffer(gl.FRAMEBUFFER, null);
+  } else if (what === 'read') {
+    gl.readPixels(0, 0, w, h, gl.RGBA, gl.UNSIGNED_BYTE, new Uint8Array(w * h * 4));
+  } else if (what === 'render') {
+    H.orig(m.scene, m.camera);
+  }
+  fin();
+  const ms = performance.now() - t0;
+  for (const [o, v] of saved) o.visible = v;
+  return ms;
+}"""
+
+
+def stages(args: argparse.Namespace, out: dict[str, Any]) -> None:
+    """Where a picture after a target move spends its time, stage by stage, and what each
+    primitive it is made of costs alone (``--stages N``: N samples of each, medians; the new
+    path, one robosuite Lift rollout). The canvas is redrawn afterwards (the next picture)."""
+    from hevo.core import Case
+    from hevo.plugins.interfaces.viser import STATIC_NODES, ViserInterface
+    from hevo.plugins.simulators.robosuite import RobosuiteSimulator
+
+    cfg = ViserInterface.Config(width=args.width, height=args.height, points=args.points,
+                                image_format=args.format)
+    arm = Arm("stages", ViserInterface(cfg), RobosuiteSimulator(RobosuiteSimulator.Config(
+        tasks=("lift",))), Case(task="lift", seed=0), args.width, args.height)
+    try:
+        for _ in range(3):
+            arm.step("move", 0.2)
+        arm.controls.timings.clear()
+        arm.move.clear()
+        for _ in range(args.stages):
+            arm.step("move", args.think_s)
+        res: dict[str, Any] = {"mcp_screenshot_after_move_ms_median": _med(arm.move)}
+        for k in ("total_ms", "seen_ms", "frame_ms", "capture_ms", "ack_ms"):
+            res[f"capture_{k}_median"] = _med([t[k] for t in arm.controls.timings if k in t])
+        page = arm.iface.agent_page()
+        stage = arm.iface._stage
+        opts = {"layered": True, "staticVersion": stage.static_version,
+                "staticNames": list(STATIC_NODES), "width": args.width, "height": args.height,
+                "quality": cfg.jpeg_quality / 100}
+        frames = []
+        for i in range(args.stages):
+            arm.call("move_target", {"dx": 0.01 * (-1) ** i})
+            arm.controls._sync()
+            frames.append(page.evaluate(_STAGES_FRAME, opts))
+        frame = {k: _med([f[k] for f in frames]) for k in frames[0]}
+        res["frame"] = frame
+        prim: dict[str, Any] = {}
+        for what, only in (("clear", ""), ("blit_colour_depth", ""), ("blit_colour", ""),
+                           ("blit_depth", ""), ("read", ""), ("render", "*"),
+                           *(("render", n) for n in ("/cloud", "/grid", "/target", "/robot"))):
+            name = what if what != "render" else f"render_{only.strip('/') or 'all'}"
+            name = "render_scene" if only == "*" else name
+            prim[f"{name}_ms"] = _med([page.evaluate(_STAGES_PRIMITIVE, [what, only])
+                                       for _ in range(args.stages)])
+        res["primitives"] = prim
+        # the way back: a string the size of the PNG's base64 against an empty answer
+        n = int(frame["png_base64_chars"] or 0)
+        for name, js in (("return_png_sized_string_ms", f"() => 'x'.repeat({n})"),
+                         ("return_tiny_ms", "() => 1")):
+            ts = []
+            for _ in range(args.stages):
+                t = time.perf_counter()
+                page.evaluate(js)
+                ts.append((time.perf_counter() - t) * 1000)
+            res[name] = _med(ts)
+        out["stages"] = res
+    finally:
+        arm.close()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--width", type=int, default=1280)
@@ -430,6 +549,9 @@ def main() -> None:
     ap.add_argument("--rest-s", type=float, default=2.0,
                     help="memory: each worker rests this long after its last call (a model's "
                          "turn) before it is measured")
+    ap.add_argument("--stages", type=int, default=0,
+                    help="time a picture after a move stage by stage, and its primitives alone, "
+                         "this many samples each")
     ap.add_argument("--json", type=Path, default=None, help="also write the numbers here")
     args = ap.parse_args()
 
@@ -439,6 +561,8 @@ def main() -> None:
                            "baseline_rev": args.baseline_rev}
     if args.shots > 0:
         latency(args, out)
+    if args.stages > 0:
+        stages(args, out)
     memory(args, out, old=False)
     if args.baseline_rev:
         memory(args, out, old=True)
