@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import HevoError
-from .stats import wilson
+from .stats import at_or_below, wilson
 from .status import fmt_result, load_status
 
 
@@ -40,6 +40,15 @@ def summarize(st: dict[str, Any]) -> dict[str, Any]:
     def of(x: dict[str, Any] | None) -> dict[str, Any] | None:
         return _rate(x["successes"], x["n_run"]) if x else None
 
+    # the paper's "22 of 30 challengers at or below the champion" (an early stop counts by
+    # what it settled: :func:`hevo.core.stats.at_or_below`)
+    verdicts = [at_or_below(r["challenger"]["successes"], r["challenger"]["n_run"],
+                            r["challenger"]["n"], r["champion"]["successes"],
+                            r["champion"]["n_run"])
+                for r in rounds if r["challenger"] and r["champion"]]
+    scored = [v for v in verdicts if v is not None]
+    below = sum(scored)
+
     return {
         "name": st["name"], "selector": st["selector"], "b": st["b"] or 0, "rounds": len(rounds),
         "baseline": st["baseline_successes"],
@@ -56,6 +65,8 @@ def summarize(st: dict[str, Any]) -> dict[str, Any]:
         "rollouts_run": st["rollouts_run"],
         "rollouts_saved": st["rollouts_saved"],
         "rollouts_cached": st["rollouts_cached"],
+        "challengers_scored": len(scored),
+        "challengers_at_or_below": below,
     }
 
 
@@ -81,17 +92,32 @@ def table_rows(summaries: list[dict[str, Any]]) -> list[list[str]]:
                 f"{s['heldout_nodes']} nodes)")
         rows.append([s["name"], s["selector"] or "", str(s["b"]), train,
                      f"{s['promotions']} of {s['rounds']}", _ci(s["heldout_baseline"]),
-                     _ci(s["heldout_final"]), node])
+                     _ci(s["heldout_final"]), node,
+                     f"{s['challengers_at_or_below']} of {s['challengers_scored']}"])
     return rows
+
+
+def at_or_below_line(summaries: list[dict[str, Any]]) -> str | None:
+    """Over several campaigns: how many of their challengers were at or below the champion
+    they met, with its 95% Wilson interval (None for fewer than two campaigns)."""
+    n = sum(s["challengers_scored"] for s in summaries)
+    if len(summaries) < 2 or not n:
+        return None
+    k = sum(s["challengers_at_or_below"] for s in summaries)
+    lo, hi = wilson(k, n)
+    return (f"Over these {len(summaries)} campaigns, {k} of {n} challengers were at or below the "
+            f"champion they met: {100 * k / n:.0f}% [{100 * lo:.0f}-{100 * hi:.0f}] (95% Wilson; "
+            "pooled across campaigns, which treats their rounds as independent).")
 
 
 HEADER = ["campaign", "selector", "B", "training success baseline -> final champion [95% CI]",
           "promotions", "held-out baseline [95% CI]", "held-out final champion [95% CI]",
-          "held-out node mean (range)"]
+          "held-out node mean (range)", "challengers at or below the champion"]
 
 
 SHORT_HEADER = ["campaign", "selector", "B", "train: baseline -> champion", "promotions",
-                "held-out baseline", "held-out champion", "held-out nodes: mean (range)"]
+                "held-out baseline", "held-out champion", "held-out nodes: mean (range)",
+                "challengers <= champion"]
 
 
 def _paired(p: dict[str, Any] | None) -> str:
@@ -109,6 +135,9 @@ def markdown(statuses: list[dict[str, Any]], plot_name: str) -> str:
              "challenger stopped early shows what ran (`k/m of n run`).", "",
              "| " + " | ".join(HEADER) + " |", "|" + "---|" * len(HEADER)]
     lines += ["| " + " | ".join(r) + " |" for r in table_rows(sums)]
+    pooled = at_or_below_line(sums)
+    if pooled:
+        lines += ["", pooled]
     lines += ["", "| campaign | rollouts run | from the cache | saved by early stopping |",
               "|---|---|---|---|"]
     lines += [f"| {s['name']} | {s['rollouts_run']} | {s['rollouts_cached']} | "

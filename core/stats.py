@@ -32,6 +32,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from fractions import Fraction
 from functools import lru_cache
 from statistics import NormalDist
 from typing import TYPE_CHECKING, Any, Literal, NamedTuple
@@ -44,6 +45,7 @@ __all__ = [
     "Look",
     "PairedCounts",
     "SequentialDesign",
+    "at_or_below",
     "binom_sf_half",
     "case_probabilities",
     "clopper_pearson",
@@ -121,6 +123,28 @@ def format_rate(successes: int, n_run: int, n: int | None = None) -> str:
 
 
 # --------------------------------------------------------------------------- binomial tails
+
+
+def at_or_below(successes: int, ran: int, planned: int, champion_successes: int,
+                champion_ran: int) -> bool | None:
+    """Whether a challenger scored at or below the champion it met (the paper's "22 of 30
+    challengers at or below the champion"), comparing success rates, exactly.
+
+    A challenger that ran all ``planned`` cases is compared by its rate. One stopped early is
+    never scored by what ran (the cases it ran first are not a sample): it is at or below when
+    even its best possible full score, every unrun case a success, is; above when even its worst
+    one is above; otherwise (not settled) None.
+    """
+    if champion_ran <= 0 or planned <= 0 or ran <= 0:
+        return None
+    champ = Fraction(champion_successes, champion_ran)
+    if ran >= planned:
+        return Fraction(successes, ran) <= champ
+    if Fraction(successes + planned - ran, planned) <= champ:
+        return True
+    if Fraction(successes, planned) > champ:
+        return False
+    return None
 
 
 def binom_sf_half(k: int, n: int) -> float:

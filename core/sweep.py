@@ -49,6 +49,7 @@ from .events import (
 )
 from .journal import atomic_write
 from .runstate import RunState, label_of, load_run
+from .stats import at_or_below
 
 MANIFEST = "sweep.json"
 MANIFEST_VERSION = 1
@@ -517,6 +518,12 @@ def read_campaign(run_dir: Path) -> dict[str, Any]:
                 "challenger_successes": rd.challenger_successes, "challenger_n": ch_n,
                 "challenger_rate": _rate(rd.challenger_successes, ch_n),
                 "partial": bool(rd.saved_rollouts)}
+        planned = rd.challenger_result.n if rd.challenger_result is not None else b
+        cs, ps = rd.challenger_successes, rd.champion_successes
+        step["at_or_below"] = (
+            at_or_below(cs, ch_n, planned, ps, cp_n)
+            if isinstance(cs, int) and isinstance(ch_n, int) and isinstance(planned, int)
+            and isinstance(ps, int) and isinstance(cp_n, int) else None)
         trajectory.append(step)
         if promoted:
             promotions += 1
@@ -537,9 +544,9 @@ def read_campaign(run_dir: Path) -> dict[str, Any]:
                           if h["node"] != "baseline" and h["rate"] is not None]
     rollouts = state.of(RolloutFinished)
     # the paper's "22 of 30 challengers at or below the champion": rates, so that a round whose
-    # evaluations differ in size (extra cases, an early stop) compares like with like
-    scored = [st for st in trajectory
-              if st["challenger_rate"] is not None and st["champion_rate"] is not None]
+    # evaluations differ in size (extra cases) compares like with like; an early stop counts by
+    # what it settled (:func:`hevo.core.stats.at_or_below`)
+    scored = [st for st in trajectory if st["at_or_below"] is not None]
     return {
         "run_dir": str(run_dir),
         "name": spec.get("name"),
@@ -565,9 +572,7 @@ def read_campaign(run_dir: Path) -> dict[str, Any]:
         "nodes": len(nodes),
         "promotions": promotions,
         "challengers_scored": len(scored),
-        "challengers_at_or_below": sum(
-            1 for st in scored
-            if float(st["challenger_rate"] or 0.0) <= float(st["champion_rate"] or 0.0)),
+        "challengers_at_or_below": sum(1 for st in scored if st["at_or_below"]),
         "rollouts_run": sum(1 for r in rollouts if not r.cached),
         "rollouts_cached": sum(1 for r in rollouts if r.cached),
     }

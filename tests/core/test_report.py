@@ -35,6 +35,35 @@ def test_the_table_has_intervals(tmp_path: Path) -> None:
     assert "held-out final champion" in md and "3/4 (30-95%)" in md
 
 
+def test_challengers_at_or_below_the_champion_count_ties_and_early_stops(tmp_path: Path
+                                                                           ) -> None:
+    # the paper's "22 of 30": round 1's 3/4 beat 2/4; round 2's 0 of 2 run is at or below 3/4
+    st = load_status(_run(tmp_path))
+    s = summarize(st)
+    assert (s["challengers_at_or_below"], s["challengers_scored"]) == (1, 2)
+    md = markdown([st], "training.png")
+    assert md.splitlines()[6].endswith("| 1 of 2 |")
+    assert "Over these" not in md  # nothing is pooled for one campaign
+    # a tie is at or below: a challenger equal to its champion is not better
+    tie = write_run(tmp_path / "tie", [
+        *rollouts(C0, "1100"),
+        {"event": "evaluation_finished", "label": f"train-{C0[:12]}", "successes": 2, "n": 4},
+        *rollouts(C1, "0011"), old_round(1, C0, C1, 2, 2, False)])
+    st2 = load_status(tie)
+    assert (summarize(st2)["challengers_at_or_below"], summarize(st2)["challengers_scored"]) \
+        == (1, 1)
+    # an early stop counts by what it settled, never by the rate of what ran
+    from hevo.core.stats import at_or_below
+    assert at_or_below(69, 76, 100, 93, 100) is True  # at most 93/100 with its 24 unrun
+    assert at_or_below(95, 96, 100, 93, 100) is False  # at least 95/100
+    assert at_or_below(80, 90, 100, 85, 100) is None  # 80..90 of 100: not settled
+    assert at_or_below(3, 4, 4, 3, 4) is True and at_or_below(4, 4, 4, 3, 4) is False
+    pooled = markdown([st, st2], "training.png")
+    # 2 of 3 pooled, with its Wilson interval
+    assert "Over these 2 campaigns, 2 of 3 challengers were at or below the champion they " \
+           "met: 67% [21-94]" in pooled
+
+
 def test_report_writes_the_plot(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     run = _run(tmp_path)
     out = report([run])

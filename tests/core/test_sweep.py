@@ -163,7 +163,9 @@ def test_read_campaign_reads_old_and_new_journal_fields(tmp_path: Path) -> None:
     assert c["node_mean"] == pytest.approx(0.4) and c["nodes"] == 2
     assert c["heldout"][1]["train"] == {"successes": 1, "n": 4, "rate": 0.25, "partial": True}
     assert (c["rollouts_run"], c["rollouts_cached"]) == (1, 1)
-    assert (c["challengers_at_or_below"], c["challengers_scored"]) == (1, 2)  # 1/4 <= 5/10
+    # round 1's 5/10 beat 2/10; round 2 stopped at 1 of 4 run with 6 unrun: 1..7 of 10 against
+    # 5/10 is not settled, so it is not scored (the rate of what ran is not a sample)
+    assert (c["challengers_at_or_below"], c["challengers_scored"]) == (0, 1)
 
     # the new fields: n is planned, n_run ran with an outcome (infra errors excluded), ci95,
     # and the round's own evaluation summaries
