@@ -457,10 +457,7 @@ class Evaluator:
                 self.budget.spend(self.cost(req, r))
             self._log(req, r)
             self._store_cache(req, r)
-            self.reporter.rollout_finished(req.label, r)
-            if self.hooks is not None:
-                self.hooks.notify("hevo_rollout_finished", run_dir=str(self.run_dir),
-                                  label=req.label, rollout=r)
+            self._announce(req, r)
 
         runner = self._runner_now()
         t0 = time.monotonic()
@@ -517,8 +514,16 @@ class Evaluator:
                                       cache_key=key)
             done[c.key] = r
             self._log(req, r)
-            self.reporter.rollout_finished(req.label, r)
+            self._announce(req, r)
         return left
+
+    def _announce(self, req: Request, r: Rollout) -> None:
+        """A rollout's record was written (run, or taken from the cache): the reporter and the
+        ``hevo_rollout_finished`` observers hear of it."""
+        self.reporter.rollout_finished(req.label, r)
+        if self.hooks is not None:
+            self.hooks.notify("hevo_rollout_finished", run_dir=str(self.run_dir),
+                              label=req.label, rollout=r)
 
     def _store_cache(self, req: Request, r: Rollout) -> None:
         key = self._cache_key(req, r.case)

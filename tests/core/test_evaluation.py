@@ -146,11 +146,20 @@ def test_the_rollout_cache_and_budgets(fake_campaign: Callable[..., FakeCampaign
               journal=Journal(first / "journal.jsonl")).run([req])
     second = tmp_path / "c" / "two"
     journal = Journal(second / "journal.jsonl")
+    heard: list[tuple[str, str, bool]] = []
+
+    class Hooks:  # the registry's notify, as the campaign passes it
+        def notify(self, name: str, **kw: Any) -> None:
+            heard.append((name, kw["rollout"].case.key, kw["rollout"].cached))
+
     got, _ = Evaluator(repo=repo, settings=settings, run_dir=second, runner=runner,
-                       cache=cache, journal=journal).run([req])
+                       cache=cache, journal=journal, hooks=Hooks()).run([req])
     assert len(runner.submissions) == 1, "the second run took both from the cache"
     assert all(r.cached and r.cache_key for r in got["train-x"].values())
     assert all(e["cached"] for e in journal.events("rollout"))
+    # observers hear of a rollout taken from the cache as of one that ran
+    assert sorted(heard) == [("hevo_rollout_finished", "lift:0", True),
+                             ("hevo_rollout_finished", "lift:1", True)]
 
     # budgets: nothing starts once spent; the campaign's counts its journal
     spent = SpendBudget(0.0)
