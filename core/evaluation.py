@@ -260,22 +260,31 @@ class JournalBudget:
 
 
 class SpendBudget:
-    """``hevo eval``'s budget: what this command spent, against ``budget_usd``."""
+    """``hevo eval``'s budget: what its rollouts cost, those of earlier runs of the same eval
+    that it reuses included (:meth:`Evaluator.run` counts them), plus the next rollout at the
+    mean cost so far, against ``budget_usd``: the campaign's rule (:class:`JournalBudget`), so
+    that running again with the same budget resumes nothing it had no money for."""
 
     def __init__(self, limit: float | None) -> None:
         self.limit = limit
         self.spent = 0.0
+        self.paid = 0  # rollouts counted (run, or reused from an earlier run; not cached)
         self.reason: str | None = None
 
     def over(self) -> bool:
         b = self.limit
-        if b is not None and self.spent >= b:
-            self.reason = (f"budget of ${b:.2f} reached (spent ${self.spent:.4f} on this eval); "
-                           "run again with a larger budget_usd to resume")
+        if b is None:
+            return False
+        nxt = self.spent / self.paid if self.paid else 0.0
+        if self.spent >= b or self.spent + nxt > b:  # reached, or the next would exceed it
+            self.reason = (f"budget of ${b:.2f} would be exceeded (spent ${self.spent:.4f} on "
+                           f"this eval's rollouts, next rollout about ${nxt:.4f}); run again "
+                           "with a larger budget_usd to resume")
         return self.reason is not None
 
     def spend(self, usd: float) -> None:
         self.spent += usd
+        self.paid += 1
 
 
 class RolloutCache:
@@ -428,6 +437,10 @@ class Evaluator:
             for k, r in got.items():  # records written just before a crash
                 if self.journal is not None and not self.journal.state.has_rollout(req.label, k):
                     self._log(req, r)
+                if self.budget is not None and not r.cached:
+                    # what an earlier run spent counts (a campaign's budget reads its journal
+                    # and ignores this; ``hevo eval``'s has no other account)
+                    self.budget.spend(self.cost(req, r))
             left = [c for c in req.cases if c.key not in got]
             if left:
                 todo.append((req, left))

@@ -167,6 +167,22 @@ def test_the_rollout_cache_and_budgets(fake_campaign: Callable[..., FakeCampaign
                         runner=runner, budget=spent).run([req])
     assert stop == "budget" and spent.reason and "budget of $0.00" in spent.reason
     assert len(runner.submissions) == 1
+    # hevo eval's budget counts what an earlier run of the same eval spent on the records it
+    # reuses: running again with the same budget runs nothing it has no money for
+    paid = tmp_path / "c" / "paid"
+    runs_before = len(runner.submissions)
+    first_b = SpendBudget(1.5)
+    Evaluator(repo=repo, settings=settings, run_dir=paid, runner=runner, budget=first_b,
+              cost=lambda _q, _r: 1.0).run([req])
+    # one rollout ($1), then the next ($1 more, at the mean) would pass $1.50: it drains
+    assert first_b.reason and first_b.spent == 1.0
+    assert len(list(paid.rglob("lift__*.json"))) == 1
+    again = SpendBudget(1.5)
+    _, stop = Evaluator(repo=repo, settings=settings, run_dir=paid, runner=runner, budget=again,
+                        cost=lambda _q, _r: 1.0).run([req])
+    assert stop == "budget" and again.spent == 1.0 and "would be exceeded" in (again.reason or "")
+    assert len(runner.submissions) == runs_before + 1, "the second run started nothing"
+    assert len(list(paid.rglob("lift__*.json"))) == 1
     jb = JournalBudget(journal, 0.0)
     assert jb.spent() == 0.0 and not jb.over(), "cached rollouts cost nothing"
     journal.append("proposal", round=1, attempt=1, commit=None, message="", usage={},
