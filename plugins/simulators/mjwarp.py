@@ -45,9 +45,10 @@ _DEFAULT_CAMERAS = ("agentview", "frontview", "birdview", "robot0_eye_in_hand")
 Bounds = tuple[tuple[float, float, float], tuple[float, float, float]]
 
 
-MJWARP_INSTALL = ("pip install mujoco==3.9.0 mujoco-warp==3.9.0 warp-lang==1.13.0 on a machine with "
-                  "an NVIDIA GPU, beside hevo[robosuite] (no extra installs it: robosuite's "
-                  "extra pins mujoco 3.3.7); see docs/simulators/mjwarp.md")
+MJWARP_INSTALL = ("pip install 'hevo[mjwarp]' (mujoco 3.9.0, mujoco-warp 3.9.0, warp-lang 1.13.0), "
+                  "on a machine with an NVIDIA GPU for speed, in an environment without "
+                  "hevo[robosuite] (whose extra pins mujoco 3.3.7); add robosuite==1.5.2 h5py "
+                  "there to build task bundles; see docs/simulators/mjwarp.md")
 
 
 def require_mjwarp() -> None:
@@ -265,6 +266,7 @@ class MjwarpSimulator(Simulator):
 
     name: ClassVar[str] = "mjwarp"
     requires: ClassVar[tuple[str, ...]] = ("mujoco", "mujoco_warp", "warp")
+    extra: ClassVar[str] = "mjwarp"
     install_hint: ClassVar[str] = MJWARP_INSTALL
 
     class Config(PluginConfig):

@@ -49,6 +49,17 @@ def test_builtin_entry_point_is_declared() -> None:
     assert _config()["project"]["scripts"]["hevo"] == "hevo.core.cli:main"
 
 
+def test_every_plugin_extra_exists() -> None:
+    """A missing package's error says ``pip install 'hevo[EXTRA]'``: that extra must exist."""
+    from hevo.core.plugins import Registry
+
+    extras = _config()["project"]["optional-dependencies"]
+    named = {i.cls.extra for i in Registry(autoload=False).all() if i.cls.extra}
+    assert "mjwarp" in named and "robosuite" in named
+    missing = sorted(named - set(extras))
+    assert not missing, f"plugins name extras pyproject.toml lacks: {missing}"
+
+
 def test_conftest_is_imported_at_module_level_only() -> None:
     """Two folders have a ``conftest`` module (tests/ and tests/security/): a function-level
     ``from conftest import`` resolves to whichever one pytest imported last, so a test passes
