@@ -131,6 +131,13 @@ class SandboxSection(_Strict):
     output_kb: int = Field(1024, ge=1, le=1_048_576, description="Console output kept from a "
                            "sandboxed process, KiB (the rest is cut, and the cut recorded).")
 
+    @field_validator("mode", mode="before")
+    @classmethod
+    def _bare_off(cls, v: Any) -> Any:
+        # YAML 1.1 reads a bare `off` as false: `sandbox: {mode: off}` (and `--set
+        # sandbox.mode=off`) mean "off", as written
+        return "off" if v is False else v
+
 
 class ModelPrice(_Strict):
     """USD per million tokens for one model."""

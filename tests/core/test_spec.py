@@ -231,6 +231,18 @@ def test_valid_spec_and_defaults(fake_campaign: Callable[..., FakeCampaign]) -> 
     assert spec.section("agent") == {"type": "fake_agent", "noise": 0.0}
 
 
+def test_sandbox_off_as_written_in_yaml(fake_campaign: Callable[..., FakeCampaign]) -> None:
+    # YAML reads a bare `off` as false; the docs' `sandbox: {mode: off}` must mean off
+    c = fake_campaign(sandbox={"mode": "off"})
+    text = c.spec_path.read_text()
+    assert "mode: 'off'" in text  # the dumper quotes it; a person does not
+    c.spec_path.write_text(text.replace("mode: 'off'", "mode: off"))
+    assert yaml.safe_load(c.spec_path.read_text())["sandbox"] == {"mode": False}
+    assert c.load().sandbox.mode == "off"
+    bad = fake_campaign(sandbox={"mode": True})
+    assert "sandbox.mode" in str(_error(bad.spec_path))  # `on` is no mode
+
+
 def test_relative_paths_resolve_against_the_spec_file(
         fake_campaign: Callable[..., FakeCampaign], tmp_path: Path,
         monkeypatch: pytest.MonkeyPatch) -> None:
