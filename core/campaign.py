@@ -79,6 +79,23 @@ class CampaignResult:
     stopped: str | None = None
 
 
+
+#: the config fields that say how many rollouts an executor runs at once: local's `workers`,
+#: ray's `max_concurrent`, batched's `rollouts`
+WIDTH_FIELDS = ("workers", "max_concurrent", "rollouts")
+
+
+def block_size(executor_config: Any) -> int:
+    """Cases a decision runs between two looks when the selector has no preference: as many as
+    the executor runs at once, from its config (so the blocks never depend on the load); 1 for
+    an executor whose config names none of :data:`WIDTH_FIELDS` (or leaves it unset)."""
+    for name in WIDTH_FIELDS:
+        v = getattr(executor_config, name, None)
+        if isinstance(v, int) and not isinstance(v, bool) and v > 0:
+            return v
+    return 1
+
+
 class Campaign:
     """Runs one campaign spec in its results directory.
 
@@ -401,14 +418,7 @@ class Campaign:
         return self._extras
 
     def _block_size(self) -> int:
-        """Cases a decision runs between two looks when the selector has no preference: as many
-        as the executor runs at once (from the spec, so the blocks never depend on the load)."""
-        cfg = self.plugins.executor.config
-        for name in ("workers", "max_concurrent", "worlds"):
-            v = getattr(cfg, name, None)
-            if isinstance(v, int) and v > 0:
-                return v
-        return 1
+        return block_size(self.plugins.executor.config)
 
     def _gate(self, champion: str, head: str, ws: Workspace) -> GateResult:
         """The gate on the commit ``head`` (its exported tree, by hash; never the workspace)."""

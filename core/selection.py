@@ -17,7 +17,8 @@ the ones that did not (``Evaluation.planned``); the selector's ``decide`` reason
 explicitly. A rollout that ended in ``infra_error`` is no outcome: :func:`run_decision` raises
 :class:`InfraFailure` instead of deciding, and the loop stops (resumable once fixed).
 
-How the loop must call this module: see ``docs/selection.md``, section "Wiring".
+How the loop calls this module: ``Campaign`` in :mod:`hevo.core.campaign` (its round loop), and
+``docs/selection.md``, "What the selectors decide on".
 """
 
 from __future__ import annotations

@@ -116,6 +116,20 @@ def test_blocks_make_early_stopping_deterministic(shuffle: int | None) -> None:
     assert rec["n"] == 4 and rec["n_run"] == 2 and rec["saved"] == 2 and rec["stop"] == "settled"
 
 
+def test_the_default_block_is_the_executors_width() -> None:
+    """Between two looks a decision runs as many cases as the executor runs at once: a block of
+    1 would hand a batched executor one rollout at a time (no batch at all)."""
+    from hevo.core.campaign import block_size
+    from hevo.plugins.executors.batched import BatchedExecutor
+    from hevo.plugins.executors.local import LocalExecutor
+    from hevo.plugins.executors.ray import RayExecutor
+
+    assert block_size(LocalExecutor.Config(workers=3)) == 3
+    assert block_size(BatchedExecutor.Config(rollouts=256)) == 256
+    assert block_size(RayExecutor.Config(max_concurrent=8)) == 8
+    assert block_size(RayExecutor.Config()) == 1  # as many as the nodes fit: not known up front
+
+
 def test_early_stop_off_runs_everything_in_one_block() -> None:
     runner = Runner(SAME)
     out = decide(ChampionChallenger(), SAME, BASE, runner, default_block=2, early_stop=False)
