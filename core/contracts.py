@@ -266,8 +266,10 @@ class Controls(abc.ABC):
 
     @abc.abstractmethod
     def screenshot(self, view: str | None = None, width: int | None = None,
-                   height: int | None = None) -> Image:
-        """A picture of the scene with the target gripper drawn in."""
+                   height: int | None = None, format: str | None = None) -> Image:
+        """A picture of the scene with the target gripper drawn in. ``format`` (``png`` or
+        ``jpeg``) asks for that encoding of this picture (the harness's choice; an interface
+        that cannot give it raises ValueError); None gives the interface's own."""
 
     @abc.abstractmethod
     def target(self) -> Pose:

@@ -122,8 +122,8 @@ class ControlsProxy(Controls):
         return [str(v) for v in self._ask("views")]
 
     def screenshot(self, view: str | None = None, width: int | None = None,
-                   height: int | None = None) -> Image:
-        d = self._ask("screenshot", view=view, width=width, height=height)
+                   height: int | None = None, format: str | None = None) -> Image:
+        d = self._ask("screenshot", view=view, width=width, height=height, format=format)
         return Image(data=d["data"], format=d["format"], label=d.get("label", ""))
 
     def target(self) -> Pose:

@@ -374,8 +374,12 @@ def _controls_call(c: Controls, method: str, a: dict[str, Any]) -> Any:
         view = a.get("view")
         if view is not None and not isinstance(view, str):
             raise TypeError("view is a string")
-        im = c.screenshot(view, opt_int(a.get("width"), 16, 4096),
-                          opt_int(a.get("height"), 16, 4096))
+        fmt = a.get("format")
+        if fmt is not None and fmt not in ("png", "jpeg", "jpg"):
+            raise ValueError("format is png or jpeg")
+        w, h = opt_int(a.get("width"), 16, 4096), opt_int(a.get("height"), 16, 4096)
+        # an interface written before `format` existed is still called without it
+        im = c.screenshot(view, w, h) if fmt is None else c.screenshot(view, w, h, format=fmt)
         return {"data": bytes(im.data), "format": im.format, "label": im.label}
     if method == "target":
         return pose_to_wire(c.target())

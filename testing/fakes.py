@@ -173,7 +173,9 @@ class FakeControls(Controls):
         return ["top"]
 
     def screenshot(self, view: str | None = None, width: int | None = None,
-                   height: int | None = None) -> Image:
+                   height: int | None = None, format: str | None = None) -> Image:
+        if format not in (None, "png"):
+            raise ValueError(f"the fake interface encodes png only, not {format!r}")
         f = self.scene.render("top", width or 32, height or 24)
         data = png_bytes(f.rgb)
         self.shots.append(data)

@@ -91,6 +91,38 @@ def test_no_object_of_the_harness_process_leads_to_the_scene(tmp_path: Path, wor
     assert end and end[0].text == "found=[]", end[0].text if end else out.timeline
 
 
+def test_the_harness_asks_for_an_image_format(tmp_path: Path, world: Any) -> None:
+    # ControlsProxy.screenshot(format=...) reaches the interface; the worker refuses what is no
+    # format, and an interface that cannot give one says so (the fake encodes PNG only)
+    tree = _tree(tmp_path, "aaaa0f", '''
+_orig_build = build_tools
+
+def build_tools(controls, params):
+    box = _orig_build(controls, params)
+    box._tools.pop("end")
+
+    @box.tool
+    def end() -> ToolResult:
+        """End the episode."""
+        got = [controls.screenshot(format="png").format, controls.screenshot().format]
+        for f in ("jpeg", "gif"):
+            try:
+                controls.screenshot(format=f)
+                got.append(f + ": no error")
+            except Exception as e:
+                got.append(f + ": " + str(e)[:120])
+        return ToolResult(text="got=" + repr(got), done=True)
+
+    return box
+''')
+    out = run_rollout(_job(tree), world).rollout
+    assert out.exit_reason == ExitReason.done, out.error
+    (text,) = [e.text for e in out.timeline if e.kind == "tool_call" and e.name == "end"]
+    assert text.startswith("got=['png', 'png', "), text
+    assert "png only" in text.split("jpeg: ")[1], text
+    assert "format is png or jpeg" in text.split("gif: ")[1], text
+
+
 def test_a_detached_daemon_does_not_outlive_its_rollout(tmp_path: Path, world: Any) -> None:
     marker = str(900000 + os.getpid() % 90000)
     tree = _tree(tmp_path, "aaaa02", _find_tools(f'''
