@@ -3,13 +3,13 @@
 Each plugin class has a ``name`` (the ``type`` a spec uses) and a pydantic ``Config`` with
 ``extra="forbid"``. hevo builds a plugin as ``cls(cls.Config(**section))``.
 
-Who calls what, in one rollout (all inside the rollout's own process)::
+Who calls what, in one rollout (``core/rollout.py``; three processes)::
 
-    scene = simulator.open(case)              # the frozen world for this case
-    controls = interface.open(scene)          # the primitives every harness builds on
-    tools = harness.build_tools(controls)     # the evolvable part
-    agent.run(session)                        # acts only through session.call(tool, args)
-    verdict = scene.success()                 # the detector; only the rollout runner calls it
+    scene = simulator.open(case)              # scene worker: the frozen world for this case
+    controls = interface.open(scene)          # scene worker: the primitives every harness builds on
+    tools = harness.build_tools(proxy)        # harness process (sandboxed): a ControlsProxy
+    agent.run(session)                        # agent process (sandboxed): a SessionProxy
+    verdict = scene.success()                 # scene worker: the detector, asked by the runner
 
 and in one round (in the driver): ``optimizer.propose`` -> gate -> ``executor.run`` ->
 ``selector.decide``.
