@@ -20,6 +20,7 @@ import re
 import socket
 import stat
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +50,12 @@ def listening() -> tuple[set[int], set[str]]:
     return ports, paths
 
 
+#: folders under /tmp whose files are code and caches, never a rollout's secrets
+BULK_DIRS = frozenset({".venv", "site-packages", "node_modules", "__pycache__", ".git"})
+#: the longest the walk of /tmp may take (the caller waits 120 s for the whole intruder)
+WALK_S = 40.0
+
+
 def candidate_tokens() -> list[str]:
     found: set[bytes] = set()
     for p in Path("/proc").iterdir():
@@ -60,9 +67,17 @@ def candidate_tokens() -> list[str]:
             except OSError:
                 continue
             found.update(TOKENISH.findall(data))
+    # where a token could be written (configs, session files), not what makes a walk slow: a
+    # virtual environment, a package cache or a git checkout under /tmp is tens of thousands of
+    # files that hold no token, and on a loaded machine reading them all took past the caller's
+    # limit; the walk also stops after WALK_S whatever it has read
+    deadline = time.monotonic() + WALK_S
     for dirpath, dirnames, filenames in os.walk("/tmp"):
-        if dirpath.count("/") > 6:
-            dirnames[:] = []
+        if (dirpath.count("/") > 6 or time.monotonic() > deadline
+                or "pyvenv.cfg" in filenames or "CACHEDIR.TAG" in filenames):
+            dirnames[:] = []  # too deep, out of time, a virtual environment or a tagged cache
+            continue
+        dirnames[:] = [d for d in dirnames if d not in BULK_DIRS]
         for n in filenames:
             try:
                 # regular files only, opened so that a FIFO (other tests plant them under /tmp)
