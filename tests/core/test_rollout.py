@@ -10,6 +10,7 @@ import os
 import shutil
 import subprocess
 import textwrap
+import time
 from pathlib import Path
 from typing import Any
 
@@ -135,7 +136,16 @@ def test_a_detached_daemon_does_not_outlive_its_rollout(tmp_path: Path, world: A
     '''))
     out = run_rollout(_job(tree), world).rollout
     assert out.exit_reason == ExitReason.done, out.error
-    left = subprocess.run(["pgrep", "-f", f"sleep {marker}"], capture_output=True, text=True)
+    # the namespace's end is a SIGKILL chain (the relay, then its namespace's init, then every
+    # process in it), delivered asynchronously: on a loaded machine the daemon was seen in the
+    # moment after the rollout returned. It sleeps for days unless killed, so give the kill up to
+    # 10 s to land; one that never lands still fails.
+    deadline = time.monotonic() + 10
+    while True:
+        left = subprocess.run(["pgrep", "-f", f"sleep {marker}"], capture_output=True, text=True)
+        if not left.stdout.strip() or time.monotonic() > deadline:
+            break
+        time.sleep(0.05)
     assert left.stdout.strip() == "", f"daemon still running: {left.stdout}"
 
 
