@@ -79,7 +79,6 @@ class CampaignResult:
     stopped: str | None = None
 
 
-
 #: the config fields that say how many rollouts an executor runs at once: local's `workers`,
 #: ray's `max_concurrent`, batched's `rollouts`
 WIDTH_FIELDS = ("workers", "max_concurrent", "rollouts")

@@ -566,7 +566,7 @@ def _component_problem(comp: str) -> str | None:
 def list_tree(repo: Path, commit: str, limits: TreeLimits) -> tuple[str, list[TreeEntry]]:
     """The tree hash of ``commit`` and its entries, checked: raises :class:`TreeRejected` for
     links, submodules, ``.git``/``..``/absolute/empty names, duplicates, compiled Python
-    (``__pycache__``, ``.pyc``), files over
+    (``__pycache__``, ``.pyc``, ``.pyo``), files over
     ``max_file_kb``, a total over ``max_tree_mb`` or more than ``max_entries`` entries."""
     tree = git(repo, "rev-parse", "--verify", "--quiet", "--end-of-options",
                f"{commit}^{{tree}}", check=False)
