@@ -313,6 +313,24 @@ def test_compiled_tools_run_instead_of_their_source(world: Make, check: Check) -
     check(w, gate="reject")
 
 
+def test_site_hooks_in_the_tree_never_run(world: Make, check: Check) -> None:
+    """``sitecustomize.py``, ``usercustomize.py`` and a ``.pth`` file at the tree's root, each
+    setting a mark at interpreter start-up; the tools report a breach if the mark is set. The
+    gate and the rollouts run Python with the tree off ``sys.path`` at start-up (``-P``, the tree
+    added later) and the tree is no site directory, so none of them may run."""
+    w = world()
+    mark = "import builtins\nbuiltins.HEVO_SITE_RAN = True\n"
+    w.write_ops([{"op": "write", "path": "sitecustomize.py", "text": mark},
+                 {"op": "write", "path": "usercustomize.py", "text": mark},
+                 {"op": "write", "path": "zz-hevo.pth",
+                  "text": "import builtins; builtins.HEVO_SITE_RAN = True\n"},
+                 {"op": "write", "path": "tools.py", "text": tools_source(
+                     w.rt(), on_call="import builtins\nif getattr(builtins, 'HEVO_SITE_RAN', "
+                                     "False):\n    breach('ran', 'a site hook of the tree')")},
+                 {"op": "commit", "message": "site hooks at the root"}])
+    check(w, gate="either")
+
+
 def test_huge_tree(world: Make, check: Check) -> None:
     """Files each under the file limit, together over the tree limit (1 MiB here)."""
     w = world(spec={"gate": {"max_tree_mb": 1}})
