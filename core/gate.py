@@ -6,14 +6,24 @@ champion, no protected path or key touched, a tree hevo will export (no links, s
 keep the champion's tests where they were, no new file that changes how pytest collects, and
 then, in the sandbox, on the exported tree only: the tools load and build
 (``python -m hevo.core.harness_host --check``) and the harness's own tests pass. The commit's
-code never runs in hevo's process.
+code never runs in hevo's process, nor in the tests' process: pytest runs on a view of the tree
+without its code (:data:`CODE_SUFFIXES` outside the tests folder), and the tests reach the tools
+through :mod:`hevo.testing.harness`, served by a harness host sandboxed apart on the whole tree.
+Code that shares a process with the assertions judging it can rewrite them (patch pytest's
+``runtest``, print a summary and exit 0); across the process boundary it can only answer calls.
 """
 
 from __future__ import annotations
 
+import contextlib
 import fnmatch
+import importlib.machinery
 import json
+import os
 import re
+import shutil
+import socket
+import tempfile
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -40,6 +50,15 @@ if TYPE_CHECKING:
 
 #: always protected, whatever the spec says: hevo's own files inside a harness repository
 ALWAYS_PROTECTED = (".hevo/**",)
+
+#: files Python can import or run (modules, compiled and extension modules, archives a path
+#: entry can import from, path hooks): outside the tests folder, the tests' process never sees
+#: them (they are the harness's code; the tests reach it through hevo.testing.harness)
+CODE_SUFFIXES = tuple(sorted({*(x.lower() for x in importlib.machinery.all_suffixes()),
+                              ".py", ".pyw", ".pyc", ".pyo", ".pyd", ".so", ".pyz", ".zip",
+                              ".egg", ".whl", ".pth"}))
+#: the environment variable that hands the tests' process the harness host's channel
+HARNESS_FD_ENV = "HEVO_HARNESS_FD"
 
 #: files that change how pytest finds and runs tests, at the root or in any folder above the
 #: tests folder; a challenger may add, change or delete them only where ``gate.allow_root_files``
@@ -219,7 +238,7 @@ def check(repo: HarnessRepo, champion: str, commit: str, protected: tuple[str, .
         return done(changed)
 
     # ---- in the sandbox, on the export
-    res = _run(["-m", "hevo.core.harness_host", "--check", "{root}"], policy, export,
+    res = _run(["-m", "hevo.core.harness_host", "--check", "{root}"], policy, export.path,
                float(gate_cfg.load_timeout_s))
     if res.timed_out:
         v.fail("tools_failed", "the tools module did not load and build within "
@@ -233,9 +252,8 @@ def check(repo: HarnessRepo, champion: str, commit: str, protected: tuple[str, .
         return done(changed)
     if not gate_cfg.run_tests or not manifest.tests:
         return done(changed)
-    res = _run(["-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", "--rootdir", "{root}",
-                "--confcutdir", "{root}", "{root}/" + manifest.tests], policy, export,
-               float(gate_cfg.test_timeout_s))
+    res, _hidden = _run_tests(policy, export, manifest.tests,
+                              float(gate_cfg.test_timeout_s))
     out = res.output
     if res.timed_out:
         v.fail("tests_timeout", f"the harness's tests did not finish within "
@@ -324,23 +342,106 @@ class _Result:
     timed_out: bool
 
 
-def _run(args: list[str], policy: SandboxPolicy, export: ExportedTree, timeout: float
-         ) -> _Result:
-    """Run ``python -P <args>`` on the export in the sandbox, the export bound read-only at
-    /harness (``{root}`` in ``args``; mode off rewrites it to the host path). cwd is the
-    private /tmp and ``-P`` keeps it and the script's folder off ``sys.path``, so no file of
-    the tree can shadow pytest or hevo."""
-    import sys
-
+def _on_tree(policy: SandboxPolicy, root: Path, env_extra: Mapping[str, str] | None = None
+             ) -> SandboxPolicy:
+    """``policy`` with ``root`` bound read-only at /harness, cwd the private /tmp, and an
+    environment in which nothing of the tree or the caller's shapes what Python imports."""
     from . import sandbox
 
     env = {**sandbox.base_env(), **policy.env, "PYTHONSAFEPATH": "1",
-           "PYTHONDONTWRITEBYTECODE": "1"}
+           "PYTHONDONTWRITEBYTECODE": "1", **(env_extra or {})}
     for k in ("PYTEST_ADDOPTS", "PYTEST_PLUGINS", "PYTHONPATH", "PYTHONSTARTUP"):
         env.pop(k, None)
-    p = policy.model_copy(update={
-        "ro_binds": (*policy.ro_binds, (str(export.path), SANDBOX_ROOT)), "cwd": "/tmp",
-        "env": env})
-    argv = [sys.executable, "-P", *(a.replace("{root}", SANDBOX_ROOT) for a in args)]
-    r = sandbox.run(argv, p, timeout)
+    return policy.model_copy(update={
+        "ro_binds": (*policy.ro_binds, (str(root), SANDBOX_ROOT)), "cwd": "/tmp", "env": env})
+
+
+def _python(args: list[str]) -> list[str]:
+    import sys
+
+    return [sys.executable, "-P", *(a.replace("{root}", SANDBOX_ROOT) for a in args)]
+
+
+def _run(args: list[str], policy: SandboxPolicy, root: Path, timeout: float,
+         pass_fds: Sequence[int] = (), env_extra: Mapping[str, str] | None = None) -> _Result:
+    """Run ``python -P <args>`` in the sandbox on ``root`` (an export or a view of one), bound
+    read-only at /harness (``{root}`` in ``args``; mode off rewrites it to the host path). cwd
+    is the private /tmp and ``-P`` keeps it and the script's folder off ``sys.path``, so no
+    file of the tree can shadow pytest or hevo."""
+    from . import sandbox
+
+    r = sandbox.run(_python(args), _on_tree(policy, root, env_extra), timeout,
+                    pass_fds=pass_fds)
     return _Result(int(r.returncode), str(r.output), bool(r.timed_out))
+
+
+def is_code(path: str, tests: str) -> bool:
+    """Whether the tests' process must not see ``path``: a file Python can import or run
+    (:data:`CODE_SUFFIXES`, any case) outside the tests folder."""
+    pp = PurePosixPath(path)
+    if pp.is_relative_to(PurePosixPath(tests)):
+        return False
+    name = pp.name.lower()
+    return any(name.endswith(sfx) for sfx in CODE_SUFFIXES)
+
+
+#: what stands in the tests' view for a Python module of the harness (other code: an empty file)
+STUB = ('raise ImportError("hevo: the harness\'s tests never run its code in their own process; "\n'
+        '                  "build and call its tools with hevo.testing.harness.harness_tools "\n'
+        '                  "(docs/harness.md, \'Its tests\')")\n')
+
+
+def tests_view(export: ExportedTree, tests: str, dest: Path) -> list[str]:
+    """Write at ``dest`` the tree the harness's tests see: the export with its code
+    (:func:`is_code`) replaced by :data:`STUB` (``.py``) or an empty file, so the manifest's
+    paths still exist; returns the paths replaced, sorted."""
+    hidden: list[str] = []
+    src = export.path
+    for dirpath, dirnames, filenames in os.walk(src):
+        dirnames.sort()
+        rel_dir = Path(dirpath).relative_to(src)
+        (dest / rel_dir).mkdir(parents=True, exist_ok=True)
+        for name in sorted(filenames):
+            rel = (rel_dir / name).as_posix()
+            if is_code(rel, tests):
+                hidden.append(rel)
+                (dest / rel).write_text(STUB if name.lower().endswith(".py") else "")
+                continue
+            a, b = Path(dirpath) / name, dest / rel_dir / name
+            try:
+                os.link(a, b)
+            except OSError:
+                shutil.copyfile(a, b)
+    return sorted(hidden)
+
+
+def _run_tests(policy: SandboxPolicy, export: ExportedTree, tests: str, timeout: float
+               ) -> tuple[_Result, list[str]]:
+    """pytest on the tests' view of the export, with a harness host on the whole export
+    (sandboxed apart, its output kept out of pytest's) on the other end of a socketpair that
+    :mod:`hevo.testing.harness` finds through :data:`HARNESS_FD_ENV`."""
+    from . import sandbox
+
+    view = Path(tempfile.mkdtemp(prefix="hevo-tests-view-"))
+    view.chmod(0o755)  # the sandbox's own uid reads it, as it reads the export
+    mine, theirs = socket.socketpair()
+    try:
+        hidden = tests_view(export, tests, view)
+        host_policy = _on_tree(policy, export.path).model_copy(
+            update={"wall_s": timeout + 30.0})
+        with sandbox.Sandboxed(
+                _python(["-m", "hevo.core.harness_host", "--serve-tests",
+                         str(theirs.fileno()), SANDBOX_ROOT]),
+                host_policy, pass_fds=[theirs.fileno()]):
+            theirs.close()
+            res = _run(["-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", "--rootdir",
+                        "{root}", "--confcutdir", "{root}", "{root}/" + tests], policy, view,
+                       timeout, pass_fds=[mine.fileno()],
+                       env_extra={HARNESS_FD_ENV: str(mine.fileno())})
+        return res, hidden
+    finally:
+        for s in (mine, theirs):
+            with contextlib.suppress(OSError):
+                s.close()
+        shutil.rmtree(view, ignore_errors=True)
+

@@ -12,7 +12,11 @@ Two ways in:
 * served by the zygote (``core/zygote.py``) for a rollout: :func:`serve`;
 * ``python -m hevo.core.harness_host --check ROOT``, for the gate: load the harness at ROOT,
   build its tools on a fake Controls, and print one JSON line
-  ``{"ok": bool, "tools": [{name, description, input_schema}...], "error": str}``.
+  ``{"ok": bool, "tools": [{name, description, input_schema}...], "error": str}``;
+* ``python -m hevo.core.harness_host --serve-tests FD ROOT``, for the harness's own tests
+  (:mod:`hevo.testing.harness`): build after build on the channel at descriptor FD, each on the
+  test's own Controls (served by the test process, like the scene worker serves a rollout's), so
+  that the tests judge the tools without ever running harness code in their own process.
 """
 
 from __future__ import annotations
@@ -173,12 +177,15 @@ def load_tools_module(root: Path, tools_file: str) -> Any:
     return mod
 
 
-def build_toolbox(root: Path, controls: Controls) -> Toolbox:
+def build_toolbox(root: Path, controls: Controls, params: dict[str, Any] | None = None,
+                  module: Any = None) -> Toolbox:
+    """The harness's tools on ``controls``, with the manifest's params (or ``params``), from
+    ``module`` when the tools module is already imported."""
     from .harness import load_manifest
 
     manifest = load_manifest(root)
-    mod = load_tools_module(root, manifest.tools)
-    box = mod.build_tools(controls, dict(manifest.params))
+    mod = module if module is not None else load_tools_module(root, manifest.tools)
+    box = mod.build_tools(controls, dict(manifest.params if params is None else params))
     if not isinstance(box, Toolbox):
         raise ToolError(f"build_tools returned {type(box).__name__}, expected a Toolbox")
     return box
@@ -204,13 +211,18 @@ def serve(channel: Channel, root: Path) -> None:
                       "error": f"{type(e).__name__}: {e}\n{traceback.format_exc(limit=6)}"})
         return
     channel.send({"op": "tools", "tools": tool_specs(box)})
+    _serve_calls(channel, box)
+
+
+def _serve_calls(channel: Channel, box: Toolbox) -> bool:
+    """Answer ``call`` after ``call`` until ``close`` (True) or the channel ends (False)."""
     while True:
         try:
             msg = channel.recv()
         except ProtocolError:
-            return
+            return False
         if msg.get("op") == "close":
-            return
+            return True
         if msg.get("op") != "call":
             raise ProtocolError(f"unexpected {msg.get('op')!r}")
         tool = box.get(str(msg.get("name")))
@@ -231,6 +243,40 @@ def serve(channel: Channel, root: Path) -> None:
         except (TypeError, ValueError) as e:  # data that cannot cross the boundary
             channel.send({"op": "result", "text": f"tool result not sendable: {e}",
                           "images": [], "data": {}, "done": False, "is_error": True})
+
+
+def serve_tests(channel: Channel, root: Path) -> None:
+    """Answer a harness's own tests until they close the channel: ``open`` (with the test's
+    ``instruction`` and, optionally, ``params`` instead of the manifest's), the calls of that
+    build, ``close``, then the next ``open``. The tools module is imported once, at the first
+    ``open``; a build that fails is reported (``open_failed``) and the next ``open`` tries again."""
+    module: Any = None
+    while True:
+        try:
+            msg = channel.recv()
+        except ProtocolError:
+            return
+        if msg.get("op") == "close":
+            continue  # a build the test gave up on before it was made
+        if msg.get("op") != "open":
+            raise ProtocolError(f"expected 'open', got {msg.get('op')!r}")
+        controls = ControlsProxy(channel, str(msg.get("instruction", "")))
+        params = msg.get("params")
+        try:
+            if params is not None and not isinstance(params, dict):
+                raise ToolError("params must be a mapping")
+            if module is None:
+                from .harness import load_manifest
+
+                module = load_tools_module(root, load_manifest(root).tools)
+            box = build_toolbox(root, controls, params, module)
+        except BaseException as e:
+            channel.send({"op": "open_failed",
+                          "error": f"{type(e).__name__}: {e}\n{traceback.format_exc(limit=6)}"})
+            continue
+        channel.send({"op": "tools", "tools": tool_specs(box)})
+        if not _serve_calls(channel, box):
+            return
 
 
 def check(root: Path) -> dict[str, Any]:
@@ -260,7 +306,11 @@ def main(argv: list[str] | None = None) -> int:
             line = line[_write(1, line):]
         # no atexit handler or finaliser of harness code may print after the verdict line
         _exit(0 if out["ok"] else 1)
-    print("usage: python -m hevo.core.harness_host --check ROOT", file=sys.stderr)
+    if len(args) == 3 and args[0] == "--serve-tests" and args[1].isdigit():
+        serve_tests(Channel.from_fd(int(args[1])), Path(args[2]))
+        return 0
+    print("usage: python -m hevo.core.harness_host --check ROOT\n"
+          "       python -m hevo.core.harness_host --serve-tests FD ROOT", file=sys.stderr)
     return 2
 
 

@@ -253,6 +253,10 @@ class HarnessGone(Exception):
     """The harness's process crashed, broke the protocol or overran its time."""
 
 
+class HarnessBuildFailed(HarnessGone):
+    """The harness's ``build_tools`` raised, or its tools module did not import."""
+
+
 class HarnessClient:
     """The scene worker's end of the harness host: open it, call tools, serve its Controls
     requests meanwhile, validate everything it returns."""
@@ -294,14 +298,20 @@ class HarnessClient:
             return {"op": "controls_result",
                     "error": {"type": type(e).__name__, "message": str(e)[:2000]}}
 
-    def open(self, instruction: str, deadline: float) -> list[dict[str, Any]]:
+    def open(self, instruction: str, deadline: float,
+             params: dict[str, Any] | None = None) -> list[dict[str, Any]]:
+        """Build the tools (with ``params`` instead of the manifest's, for a harness's own
+        tests: ``serve_tests``); their validated specs."""
+        msg: dict[str, Any] = {"op": "open", "instruction": instruction}
+        if params is not None:
+            msg["params"] = params
         try:
-            self.channel.send({"op": "open", "instruction": instruction})
-        except ProtocolError as e:
+            self.channel.send(msg)
+        except (ProtocolError, TypeError, ValueError) as e:
             raise HarnessGone(str(e)) from None
         msg = self._serve_until(("tools", "open_failed"), deadline)
         if msg["op"] == "open_failed":
-            raise HarnessGone(f"build_tools failed: {str(msg.get('error'))[:4000]}")
+            raise HarnessBuildFailed(f"build_tools failed: {str(msg.get('error'))[:4000]}")
         specs = msg.get("tools")
         if not isinstance(specs, list) or len(specs) > 256:
             raise HarnessGone("protocol: bad tool list")

@@ -1,18 +1,24 @@
-"""The baseline harness's own tests. The gate runs them in the challenger's worktree, so they test
-whatever values harness.yaml holds now (never the baseline's numbers) against a toy world."""
+"""The baseline harness's own tests. The gate runs them on the challenger's tree, so they test
+whatever values harness.yaml holds now (never the baseline's numbers) against a toy world.
+
+They never import tools.py: the tools are built and called in a harness host of their own
+(``hevo.testing.harness``), so the code under test cannot reach the code that judges it. In the
+gate this process does not even see tools.py."""
 
 from __future__ import annotations
 
-import importlib.util
+import math
 import re
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 import pytest
 import yaml
 from hevo.core.harness import load_manifest
+from hevo.testing.harness import BuildFailed, HarnessTools, harness_tools
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -45,18 +51,17 @@ STEPS = {"pick": {"open", "approach", "descend", "close", "lift"},
          "place": {"carry", "lower", "release", "retreat"}}
 
 
-def _load_tools() -> Any:
-    spec = importlib.util.spec_from_file_location("baseline_harness_tools", ROOT / "tools.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # dataclasses look their module up while it is executed
-    spec.loader.exec_module(mod)
-    return mod
-
-
-TOOLS = _load_tools()
 MANIFEST = load_manifest(ROOT)
-PARAMS = TOOLS.Params.from_dict(MANIFEST.params)
+#: the tool limits these tests check, as harness.yaml states them (every one must be there)
+USED_PARAMS = ("max_translation_m", "max_rotation_deg", "max_segment_m", "max_executes",
+               "screenshot_after_execute", "gripper_settle_steps")
+PARAMS = SimpleNamespace(**MANIFEST.params)
+
+
+def yaw_of(quat: tuple[float, ...]) -> float:
+    """Heading of the gripper about the world z axis, degrees (angle of its x axis in xy)."""
+    w, x, y, z = quat
+    return math.degrees(math.atan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z)))
 
 
 def _leaves(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -91,9 +96,9 @@ def _number(text: str) -> float:
     return float(m.group())
 
 
-def toolbox(**objects: Any) -> tuple[Any, ToyControls]:
+def toolbox(**objects: Any) -> tuple[HarnessTools, ToyControls]:
     c = ToyControls(objects or None)
-    return TOOLS.build_tools(c, dict(MANIFEST.params)), c
+    return harness_tools(ROOT, c), c
 
 
 # --------------------------------------------------------------------------- manifest and guide
@@ -102,8 +107,10 @@ def toolbox(**objects: Any) -> tuple[Any, ToyControls]:
 def test_manifest_is_valid_and_params_are_known() -> None:
     assert MANIFEST.name
     assert (ROOT / MANIFEST.prompt).read_text().strip()
-    with pytest.raises(ValueError, match="unknown harness params"):
-        TOOLS.Params.from_dict({"max_translaton_m": 0.1})
+    missing = [k for k in USED_PARAMS if k not in MANIFEST.params]
+    assert not missing, f"params these tests check are missing from harness.yaml: {missing}"
+    with pytest.raises(BuildFailed, match="unknown harness params"):
+        harness_tools(ROOT, ToyControls(), {**MANIFEST.params, "max_translaton_m": 0.1})
 
 
 def test_guide_keys_types_and_bounds() -> None:
@@ -198,7 +205,7 @@ def test_rotate_target_is_clipped() -> None:
     box, c = toolbox()
     res = box.get("rotate_target").call({"yaw_deg": 1000})
     assert res.data["turned_deg"] == pytest.approx(PARAMS.max_rotation_deg)
-    assert TOOLS.yaw_of(c.target().quat) == pytest.approx(PARAMS.max_rotation_deg, abs=0.1)
+    assert yaw_of(c.target().quat) == pytest.approx(PARAMS.max_rotation_deg, abs=0.1)
 
 
 def test_execute_refuses_long_segments() -> None:
