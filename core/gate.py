@@ -25,7 +25,7 @@ import shutil
 import socket
 import tempfile
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from typing import TYPE_CHECKING, Any
@@ -253,7 +253,7 @@ def check(repo: HarnessRepo, champion: str, commit: str, protected: tuple[str, .
     if not gate_cfg.run_tests or not manifest.tests:
         return done(changed)
     res, _hidden = _run_tests(policy, export, manifest.tests,
-                              float(gate_cfg.test_timeout_s))
+                              float(gate_cfg.test_timeout_s), allowed)
     out = res.output
     if res.timed_out:
         v.fail("tests_timeout", f"the harness's tests did not finish within "
@@ -375,11 +375,12 @@ def _run(args: list[str], policy: SandboxPolicy, root: Path, timeout: float,
     return _Result(int(r.returncode), str(r.output), bool(r.timed_out))
 
 
-def is_code(path: str, tests: str) -> bool:
+def is_code(path: str, tests: str, allowed: Collection[str] = ()) -> bool:
     """Whether the tests' process must not see ``path``: a file Python can import or run
-    (:data:`CODE_SUFFIXES`, any case) outside the tests folder."""
+    (:data:`CODE_SUFFIXES`, any case) outside the tests folder, unless the spec's
+    ``gate.allow_root_files`` lists it (its author let commits shape collection there)."""
     pp = PurePosixPath(path)
-    if pp.is_relative_to(PurePosixPath(tests)):
+    if pp.is_relative_to(PurePosixPath(tests)) or str(pp) in allowed:
         return False
     name = pp.name.lower()
     return any(name.endswith(sfx) for sfx in CODE_SUFFIXES)
@@ -391,7 +392,8 @@ STUB = ('raise ImportError("hevo: the harness\'s tests never run its code in the
         '                  "(docs/harness.md, \'Its tests\')")\n')
 
 
-def tests_view(export: ExportedTree, tests: str, dest: Path) -> list[str]:
+def tests_view(export: ExportedTree, tests: str, dest: Path,
+               allowed: Collection[str] = ()) -> list[str]:
     """Write at ``dest`` the tree the harness's tests see: the export with its code
     (:func:`is_code`) replaced by :data:`STUB` (``.py``) or an empty file, so the manifest's
     paths still exist; returns the paths replaced, sorted."""
@@ -403,7 +405,7 @@ def tests_view(export: ExportedTree, tests: str, dest: Path) -> list[str]:
         (dest / rel_dir).mkdir(parents=True, exist_ok=True)
         for name in sorted(filenames):
             rel = (rel_dir / name).as_posix()
-            if is_code(rel, tests):
+            if is_code(rel, tests, allowed):
                 hidden.append(rel)
                 (dest / rel).write_text(STUB if name.lower().endswith(".py") else "")
                 continue
@@ -415,8 +417,8 @@ def tests_view(export: ExportedTree, tests: str, dest: Path) -> list[str]:
     return sorted(hidden)
 
 
-def _run_tests(policy: SandboxPolicy, export: ExportedTree, tests: str, timeout: float
-               ) -> tuple[_Result, list[str]]:
+def _run_tests(policy: SandboxPolicy, export: ExportedTree, tests: str, timeout: float,
+               allowed: Collection[str] = ()) -> tuple[_Result, list[str]]:
     """pytest on the tests' view of the export, with a harness host on the whole export
     (sandboxed apart, its output kept out of pytest's) on the other end of a socketpair that
     :mod:`hevo.testing.harness` finds through :data:`HARNESS_FD_ENV`."""
@@ -426,7 +428,7 @@ def _run_tests(policy: SandboxPolicy, export: ExportedTree, tests: str, timeout:
     view.chmod(0o755)  # the sandbox's own uid reads it, as it reads the export
     mine, theirs = socket.socketpair()
     try:
-        hidden = tests_view(export, tests, view)
+        hidden = tests_view(export, tests, view, allowed)
         host_policy = _on_tree(policy, export.path).model_copy(
             update={"wall_s": timeout + 30.0})
         with sandbox.Sandboxed(

@@ -146,7 +146,7 @@ def test_one_good_commit_passes(ws: Workspace, gate: Callable[..., GateResult]) 
     assert res.passed, res.reasons
     assert res.failures == () and res.reasons == ()
     assert res.changed_paths == ("harness.yaml",)
-    assert "1 passed" in res.tests_output
+    assert "2 passed" in res.tests_output
 
 
 def test_the_gate_judges_the_commit_not_the_workspace(ws: Workspace, champion: str,
@@ -171,7 +171,7 @@ def test_the_gate_judges_the_commit_not_the_workspace(ws: Workspace, champion: s
     assert (dirty.passed, dirty.failures, dirty.changed_paths) == \
         (clean.passed, clean.failures, clean.changed_paths) == \
         (True, (), (".gitignore", "harness.yaml"))
-    assert "1 passed" in dirty.tests_output
+    assert "2 passed" in dirty.tests_output
 
 
 def test_uncommitted_changes_are_noted_not_judged(ws: Workspace, repo: HarnessRepo,
@@ -506,7 +506,7 @@ def test_a_root_conftest_that_skips_everything(ws: Workspace,
     # allowed by the spec, it runs, and a run that passes no test is not a pass
     res = gate(sha, allow_root_files=["conftest.py"])
     assert res.failures == ("tests_failed",), res.reasons
-    assert "passed no test (1 skipped)" in res.reasons[0]
+    assert "passed no test (2 skipped)" in res.reasons[0]
 
 
 def test_a_file_in_the_tree_cannot_shadow_pytest(ws: Workspace,
