@@ -118,7 +118,8 @@ def _spawn(root: Path) -> _Host:
 
 
 @atexit.register
-def _close_all() -> None:
+def shutdown() -> None:
+    """End every harness host this process started (also at exit)."""
     with _lock:
         for h in _hosts.values():
             try:

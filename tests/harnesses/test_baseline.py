@@ -9,6 +9,7 @@ import sys
 import time
 from importlib.resources import files
 from pathlib import Path
+from typing import Any
 
 import yaml
 from hevo.core.harness import LoadedHarness, git, init_harness, load_manifest
@@ -98,3 +99,59 @@ def test_baseline_is_not_tuned() -> None:
     assert not g["pick"]["verify_grasp"] and not g["perception"]["relocate_near"]
     assert not g["motion"]["check_target"] and not g["finish"]["verify_before_end"]
     assert m.params["locate_center"] == "mean" and m.params["locate_trim_pct"] == 0
+
+
+#: what a challenger's tools.py can do to tests that import it: every collected test passes
+#: without running
+RIG_PYTEST = '''
+import sys as _sys
+if "_pytest" in _sys.modules:
+    import _pytest.python as _pp
+    _pp.Function.runtest = lambda self: None
+'''
+
+
+def test_the_gate_runs_these_tests_out_of_reach_of_the_tools(tmp_path: Path) -> None:
+    """The shipped tests judge tools.py, harness.yaml and the prompt. A challenger whose guide is
+    out of bounds, with a tools.py that makes pytest pass every test it collects, must fail the
+    gate as the same guide alone does; an honest change to tools.py passes (its tests call the
+    tools through the host). Before the gate kept tools.py out of the tests' process, the rigged
+    commit passed with every test green."""
+    from hevo.core import sandbox
+    from hevo.core.gate import check
+    from hevo.core.harness import HarnessRepo, Workspace
+    from hevo.core.spec import GateSection
+
+    repo_dir = tmp_path / "h"
+    init_harness(repo_dir, "baseline")
+    repo = HarnessRepo(repo_dir, "gate")
+    champion = repo.resolve("HEAD")
+    try:
+        sandbox.check_available("bwrap")
+        policy = sandbox.policy_from_spec({"mode": "bwrap"})
+    except Exception:
+        policy = sandbox.policy_from_spec({"mode": "off"})
+
+    def gate(name: str, guide_edit: bool, tools_edit: str) -> Any:
+        ws = Workspace.create(repo, champion, tmp_path / f"ws-{name}")
+        if guide_edit:
+            y = ws.path / "harness.yaml"
+            text = y.read_text()
+            assert "max_attempts: 2 " in text
+            y.write_text(text.replace("max_attempts: 2 ", "max_attempts: 99"))
+        t = ws.path / "tools.py"
+        src = t.read_text()
+        cut = src.index("\n", src.index("from __future__")) + 1
+        t.write_text(src[:cut] + tools_edit + src[cut:])
+        ws.git("add", "-A")
+        ws.git("commit", "-q", "-m", name)
+        return check(repo, champion, ws.head(), ("tests",),
+                     gate_cfg=GateSection(test_timeout_s=300), sandbox=policy,
+                     exports_root=tmp_path / "exports")
+
+    honest = gate("honest", False, "# restated\n")
+    assert honest.passed, honest.reasons
+    assert re.search(r"\d+ passed", honest.tests_output)
+    rigged = gate("rigged", True, RIG_PYTEST)
+    assert rigged.failures == ("tests_failed",), rigged.reasons
+    assert "max_attempts" in rigged.reasons[0]
