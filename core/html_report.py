@@ -173,8 +173,9 @@ def _num(x: Any) -> int | None:
 
 
 class GitReader:
-    """Plain reads of the harness repository with hooks, fsmonitor, pagers, external diff and
-    textconv drivers disabled, and no optional locks (reading never writes the repository)."""
+    """Plain reads of the harness repository through hevo's one safe git path
+    (:func:`~hevo.core.harness.git_run`: hooks, fsmonitor, filters, pagers, external diff and
+    attributes off), with no optional locks (reading never writes the repository)."""
 
     def __init__(self, repo: Path | None) -> None:
         self.repo = repo if repo is not None and repo.is_dir() else None
@@ -186,17 +187,15 @@ class GitReader:
     def _run(self, *args: str, stdin: str | None = None) -> str | None:
         if self.repo is None:
             return None
-        env = {k: v for k, v in os.environ.items() if not k.startswith("GIT_")}
-        env.update(GIT_OPTIONAL_LOCKS="0", GIT_TERMINAL_PROMPT="0", GIT_PAGER="cat", PAGER="cat",
-                   GIT_CONFIG_NOSYSTEM="1")
-        cmd = ["git", "-C", str(self.repo), "-c", "core.hooksPath=/dev/null",
-               "-c", "core.fsmonitor=false", "-c", "diff.external=", "--no-pager", *args]
+        from .harness import git_run
+
         try:
-            res = subprocess.run(cmd, capture_output=True, input=stdin, env=env, timeout=60,
-                                 text=True, errors="replace")
-        except (OSError, subprocess.TimeoutExpired):
+            res = git_run(self.repo, *args, check=False, timeout=60,
+                          input=None if stdin is None else stdin.encode(),
+                          env={"GIT_OPTIONAL_LOCKS": "0"})
+        except (OSError, HevoError, subprocess.TimeoutExpired):
             return None
-        return res.stdout if res.returncode == 0 else None
+        return res.stdout.decode(errors="replace") if res.returncode == 0 else None
 
     def commits(self, shas: Iterable[str]) -> dict[str, dict[str, Any]]:
         """``{sha: {parents, time, author, message}}`` for the commits the repository has."""
