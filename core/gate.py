@@ -395,8 +395,9 @@ STUB = ('raise ImportError("hevo: the harness\'s tests never run its code in the
 def tests_view(export: ExportedTree, tests: str, dest: Path,
                allowed: Collection[str] = ()) -> list[str]:
     """Write at ``dest`` the tree the harness's tests see: the export with its code
-    (:func:`is_code`) replaced by :data:`STUB` (``.py``) or an empty file, so the manifest's
-    paths still exist; returns the paths replaced, sorted."""
+    (:func:`is_code`) replaced by :data:`STUB` (a ``.py`` module) or an empty file (a package's
+    ``__init__.py``, anything else), so the manifest's paths and the packages still exist;
+    returns the paths replaced, sorted."""
     hidden: list[str] = []
     src = export.path
     for dirpath, dirnames, filenames in os.walk(src):
@@ -407,7 +408,10 @@ def tests_view(export: ExportedTree, tests: str, dest: Path,
             rel = (rel_dir / name).as_posix()
             if is_code(rel, tests, allowed):
                 hidden.append(rel)
-                (dest / rel).write_text(STUB if name.lower().endswith(".py") else "")
+                # a package's __init__.py stays importable (empty), so that pytest can still
+                # name a test module inside the tree; every other module raises
+                py = name.lower().endswith(".py") and name != "__init__.py"
+                (dest / rel).write_text(STUB if py else "")
                 continue
             a, b = Path(dirpath) / name, dest / rel_dir / name
             try:

@@ -647,3 +647,54 @@ def test_the_users_checkout_is_never_touched(fake_campaign: Make) -> None:
     assert not (h / ".hevo").exists()
     wts = h / ".git" / "worktrees"
     assert not wts.exists() or os.listdir(wts) == []
+
+
+# --------------------------------------------------------------------------- the tests' view
+
+
+def test_the_tests_process_sees_no_code_of_the_commit(ws: Workspace,
+                                                      gate: Callable[..., GateResult]) -> None:
+    """Through the gate, a test that looks at the tree finds the commit's data as committed and
+    each code file outside the tests folder replaced (a module by the stub, a package's
+    __init__.py and other code by an empty file), while the tools still build and answer in
+    the harness host (the fake harness's own test calls them)."""
+    probe = (
+        "from pathlib import Path\n"
+        "ROOT = Path(__file__).parents[1]\n\n"
+        "def test_view():\n"
+        "    assert 'hevo.testing.harness' in (ROOT / 'tools.py').read_text()\n"
+        "    assert 'hevo.testing.harness' in (ROOT / 'pkg' / 'mod.py').read_text()\n"
+        "    assert (ROOT / 'pkg' / '__init__.py').read_text() == ''\n"
+        "    assert (ROOT / 'lib.zip').read_bytes() == b''\n"
+        "    assert (ROOT / 'fast.cpython-311-x86_64-linux-gnu.so').read_bytes() == b''\n"
+        "    assert (ROOT / 'NOTES.md').read_text() == 'kept\\n'\n"
+        "    assert (ROOT / 'tests' / 'helper.py').read_text() == 'X = 1\\n'\n")
+    sha = commit(ws, {"tests/test_view.py": probe, "tests/helper.py": "X = 1\n",
+                      "pkg/__init__.py": "import os\n", "pkg/mod.py": "Y = 2\n",
+                      "lib.zip": b"PK\x05\x06" + bytes(18),
+                      "fast.cpython-311-x86_64-linux-gnu.so": b"\x7fELF",
+                      "NOTES.md": "kept\n"})
+    res = gate(sha)
+    assert res.passed, res.reasons
+    assert "3 passed" in res.tests_output
+
+
+def test_tests_view_lists_what_it_replaced(tmp_path: Path) -> None:
+    from hevo.core.gate import STUB, tests_view
+    from hevo.core.harness import ExportedTree
+
+    src = tmp_path / "export"
+    files = {"tools.py": "x", "A.PY": "x", "pkg/__init__.py": "x", "d.pth": "x", "w.WHL": "x",
+             "tests/t.py": "t", "tests/sub/s.py": "s", "conftest.py": "c", "harness.yaml": "h",
+             "deep/er/m.pyw": "m", "notes.txt": "n"}
+    for rel, text in files.items():
+        (src / rel).parent.mkdir(parents=True, exist_ok=True)
+        (src / rel).write_text(text)
+    dest = tmp_path / "view"
+    hidden = tests_view(ExportedTree(src, "c" * 40, "t" * 40), "tests", dest,
+                        allowed={"conftest.py"})
+    assert hidden == ["A.PY", "d.pth", "deep/er/m.pyw", "pkg/__init__.py", "tools.py", "w.WHL"]
+    assert (dest / "tools.py").read_text() == STUB and (dest / "A.PY").read_text() == STUB
+    assert (dest / "pkg/__init__.py").read_text() == "" and (dest / "d.pth").read_text() == ""
+    for rel in ("tests/t.py", "tests/sub/s.py", "conftest.py", "harness.yaml", "notes.txt"):
+        assert (dest / rel).read_text() == files[rel]
