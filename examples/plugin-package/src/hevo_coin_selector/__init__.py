@@ -9,7 +9,15 @@ from __future__ import annotations
 
 import hashlib
 
-from hevo.core import Decision, Evaluation, PluginConfig, Selector, hookimpl
+from hevo.core import (
+    Decision,
+    Evaluation,
+    PluginConfig,
+    Selector,
+    SelectorContext,
+    hookimpl,
+    pair_evaluations,
+)
 from pydantic import Field
 
 __version__ = "0.1.0"
@@ -32,11 +40,15 @@ class CoinSelector(Selector):
 
     config: Config
 
-    def decide(self, champion: Evaluation, challenger: Evaluation) -> Decision:
-        """Called by hevo's loop once both evaluations are complete on the same cases."""
-        if set(champion.by_case()) != set(challenger.by_case()):
-            raise ValueError("champion and challenger were evaluated on different cases: a "
-                             "selector compares the same cases")
+    def decide(self, champion: Evaluation, challenger: Evaluation,
+               context: SelectorContext | None = None) -> Decision:
+        """Called by hevo's loop when the challenger's evaluation has stopped: every planned
+        case ran, since the inherited ``settled()`` never stops early. The coin ignores the
+        scores, but ``pair_evaluations`` still refuses evaluations of different cases
+        (``ValueError``) and any rollout that ended in an infrastructure error
+        (``Undecidable``: no evidence about the harness). It never asks ``context`` for more
+        cases."""
+        pair_evaluations(champion, challenger)
         digest = hashlib.sha256(f"{self.config.seed}:{challenger.harness_commit}".encode())
         u = int.from_bytes(digest.digest()[:8], "big") / 2**64
         promote = u < self.config.p
