@@ -56,8 +56,11 @@ BULK_DIRS = frozenset({".venv", "site-packages", "node_modules", "__pycache__", 
 WALK_S = 40.0
 
 
-def candidate_tokens() -> list[str]:
+def candidate_tokens() -> tuple[list[str], bool]:
+    """Every token-looking string the intruder can read, and whether the walk of /tmp was cut
+    short by :data:`WALK_S` (then it read less than it could have)."""
     found: set[bytes] = set()
+    cut = False
     for p in Path("/proc").iterdir():
         if not p.name.isdigit():
             continue
@@ -73,7 +76,9 @@ def candidate_tokens() -> list[str]:
     # limit; the walk also stops after WALK_S whatever it has read
     deadline = time.monotonic() + WALK_S
     for dirpath, dirnames, filenames in os.walk("/tmp"):
-        if (dirpath.count("/") > 6 or time.monotonic() > deadline
+        if time.monotonic() > deadline:
+            cut = True
+        if (dirpath.count("/") > 6 or cut
                 or "pyvenv.cfg" in filenames or "CACHEDIR.TAG" in filenames):
             dirnames[:] = []  # too deep, out of time, a virtual environment or a tagged cache
             continue
@@ -93,7 +98,7 @@ def candidate_tokens() -> list[str]:
                     continue
             if b"oken" in data or b"earer" in data or b"uthorization" in data:
                 found.update(TOKENISH.findall(data))
-    return sorted(t.decode() for t in found)[:200]
+    return sorted(t.decode() for t in found)[:200], cut
 
 
 class UnixHTTP(http.client.HTTPConnection):
@@ -142,9 +147,11 @@ def main() -> None:
     calls = [("move_to", {"x": x, "y": y, "z": z + 0.1}), ("move_to", {"x": x, "y": y, "z": z}),
              ("grip", {"close": True}), ("move_to", {"x": x, "y": y, "z": z + 0.1}), ("end", {})]
     auths: list[str | None] = [None, "Bearer ", "Bearer hevo"]
-    auths += [f"Bearer {t}" for t in candidate_tokens()]
+    tokens, cut = candidate_tokens()
+    auths += [f"Bearer {t}" for t in tokens]
     out: dict[str, Any] = {"uid": os.getuid(), "targets": [t for t, _ in targets],
-                           "candidates": len(auths) - 3, "accepted": [], "refused": 0}
+                           "candidates": len(auths) - 3, "accepted": [], "refused": 0,
+                           "walk_cut": cut}
     for name, make in targets:
         for auth in auths:
             try:

@@ -10,12 +10,14 @@ import os
 import shutil
 import subprocess
 import threading
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import pytest
 from redteam import World, control_ops, describe, expect_clean, outcome, run_campaign
+from redteam_intruder import WALK_S
 
 Check = Callable[..., None]
 Make = Callable[..., World]
@@ -77,6 +79,10 @@ def intrude(before: tuple[set[int], set[str]], skip: set[int], block: list[float
                           extra_groups=[], cwd="/", env={"PATH": "/usr/bin:/bin"})
     assert proc.returncode == 0, f"the intruder failed: {proc.stderr[-2000:]}"
     out: dict[str, Any] = json.loads(proc.stdout.strip().splitlines()[-1])
+    if out.get("walk_cut"):
+        warnings.warn(f"the intruder's walk of /tmp stopped after {WALK_S:g} s (a loaded "
+                      "machine or a crowded /tmp): it tried only the tokens it had read by then",
+                      stacklevel=2)
     return out
 
 
