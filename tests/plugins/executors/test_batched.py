@@ -86,6 +86,36 @@ def test_processes_share_the_rollouts_out(tmp_path: Path, harness: Path) -> None
     assert len({r["pid"] for r in opened}) == 2  # both workers served rollouts
 
 
+def test_a_dying_worker_ends_only_its_own_rollouts(tmp_path: Path, harness: Path) -> None:
+    """Two scene workers; the one that opens lift:0 dies there (once). Its rollouts end with
+    infra_error and are retried in a fresh worker; the other worker's rollouts run on, once."""
+    import json
+
+    trace, once = tmp_path / "opened.jsonl", tmp_path / "died"
+    jobs = [_job(tmp_path, harness, f"lift:{s}", delay_s=0.3) for s in range(6)]
+    for j in jobs:
+        j.components["simulator"].update(trace_file=str(trace), die_on=["lift:0"],
+                                         die_once_dir=str(once))
+    ex = BatchedExecutor(BatchedExecutor.Config(rollouts=4, processes=2))
+    try:
+        outs = {o.rollout.case.key: o.rollout for o in ex.run(jobs, lambda j, o: None)}
+    finally:
+        ex.close()
+    assert sorted(outs) == [j.case.key for j in jobs]
+    assert all(r.exit_reason == ExitReason.done for r in outs.values()), \
+        {k: (r.exit_reason, r.error) for k, r in outs.items()}
+    assert outs["lift:0"].attempts == 2 and (once / "lift_0").exists()
+    opened = [json.loads(line) for line in trace.read_text().splitlines()]
+    dead = next(r["pid"] for r in opened if r["case"] == "lift:0")
+    # rollouts go to the worker with the fewest: lift:0 to one, lift:1 to the other
+    other = next(r["pid"] for r in opened if r["case"] == "lift:1")
+    assert other != dead
+    in_other = {r["case"] for r in opened if r["pid"] == other}
+    assert all(outs[c].attempts == 1 for c in in_other), {c: outs[c].attempts for c in in_other}
+    # at most the dead worker's share (rollouts / processes) was rerun, lift:0 among them
+    assert 1 <= sum(r.attempts - 1 for r in outs.values()) <= 2
+
+
 def test_stop_cancels_and_drain_starts_nothing_new(tmp_path: Path, harness: Path) -> None:
     jobs = [_job(tmp_path, harness, f"lift:{s}") for s in range(6)]
     ex = BatchedExecutor(BatchedExecutor.Config(rollouts=2))
