@@ -23,6 +23,8 @@ from typing import Any
 
 import numpy as np
 
+from .redact import valid_text
+
 #: the largest frame either side accepts (a 1280x720 PNG is ~1 MB; a 20k-point cloud ~0.5 MB)
 MAX_FRAME_BYTES = 64 * 1024 * 1024
 MAX_ATTACHMENTS = 256
@@ -62,12 +64,6 @@ def _encode(obj: Any, blobs: list[bytes]) -> Any:
     if obj is None or isinstance(obj, str | int | float | bool):
         return obj
     raise TypeError(f"cannot send a {type(obj).__name__}")
-
-
-def valid_text(s: str) -> str:
-    """``s`` with every lone surrogate replaced by U+FFFD (valid text comes back unchanged:
-    only a lone surrogate encodes to bytes that are not UTF-8)."""
-    return s if s.isascii() else s.encode("utf-8", "surrogatepass").decode("utf-8", "replace")
 
 
 def _no_constant(_name: str) -> None:

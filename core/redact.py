@@ -54,6 +54,12 @@ MIN_SECRET_CHARS = 8
 TOKEN_PREFIX = "hevo_tok_"
 
 
+def valid_text(s: str) -> str:
+    """``s`` with every lone surrogate replaced by U+FFFD (valid text comes back unchanged:
+    only a lone surrogate encodes to bytes that are not UTF-8)."""
+    return s if s.isascii() else s.encode("utf-8", "surrogatepass").decode("utf-8", "replace")
+
+
 @dataclass(frozen=True)
 class _Rule:
     """A known secret format. Every match contains one of ``anchors`` (and one of ``needs``,
@@ -241,10 +247,9 @@ class Redactor:
         """``s`` with every secret replaced; ``s`` itself (the same object) when it holds none.
         A lone surrogate (text decoded from bytes that are not UTF-8, or an escape from JSON)
         becomes U+FFFD: nothing hevo writes holds text that a UTF-8 file cannot."""
-        if not s.isascii():  # only a lone surrogate encodes to bytes that are not UTF-8
-            valid = s.encode("utf-8", "surrogatepass").decode("utf-8", "replace")
-            if valid != s:
-                s = valid
+        valid = valid_text(s)
+        if valid != s:
+            s = valid
         if len(s) < MIN_SECRET_CHARS:
             return s
         out = s
