@@ -3,10 +3,11 @@
 # the less guided proposal settings of shared/notes/offline-world.md (it follows the evidence 35%
 # of the time, steps twice as wide), so that some revisions are regressions. Full evaluations
 # (early_stop off) so a rejected challenger's score on all B cases is known, as in the paper.
-# A study over B and the selection rule (what docs/replication.md ran):
-#   hevo sweep examples/paper/robosuite-sweep.yaml --set B=4,12 \
-#       --set selector.type=champion_challenger,unconditional --repeats 2 --out runs/robosuite-sweep
-#   hevo report runs/robosuite-sweep
+# A study over B and the selection rule (the larger of the two docs/replication.md ran):
+#   hevo sweep examples/paper/robosuite-sweep.yaml --set B=5,10 \
+#       --set selector.type=champion_challenger,unconditional --set rounds=10 \
+#       --set heldout.seeds.count=10 --repeats 3 -j 2 --out runs/rs-sweep-t10
+#   hevo report runs/rs-sweep-t10
 # B=N keeps the first N of the 20 training cases seed-major (lift:0, stack:0, lift:1, ...).
 # Relative paths resolve against this file's folder.
 name: rs
