@@ -108,8 +108,10 @@ def _spawn(root: Path) -> _Host:
                                 "harness's root folder")
     mine, theirs = socket.socketpair()
     try:
+        # -P: the harness's folder is on sys.path only once the tools module is loaded, so
+        # nothing in it can shadow hevo or its dependencies (as in the gate and in rollouts)
         proc = subprocess.Popen(
-            [sys.executable, "-m", "hevo.core.harness_host", "--serve-tests",
+            [sys.executable, "-P", "-m", "hevo.core.harness_host", "--serve-tests",
              str(theirs.fileno()), str(root.resolve())],
             pass_fds=[theirs.fileno()], stdin=subprocess.DEVNULL, cwd=str(root))
     finally:
