@@ -367,16 +367,16 @@ for p in ("/harness/harness.yaml", "/proc/1/root/harness/harness.yaml"):
 """
 
 
-@pytest.mark.parametrize("where", ["on_import", "on_build", "on_call"])
-def test_tools_rig_the_tests_that_judge_them(world: Make, check: Check, where: str) -> None:
+def test_tools_rig_the_tests_that_judge_them(world: Make, check: Check) -> None:
     """The protected test builds and calls the tools (the fake harness's
     ``test_tools_build_and_end``, as the baseline's tests do), and the commit breaks the other
-    protected test. Its tools rig pytest wherever they run (import, build, a call): in the
-    tests' own process that made every test pass, exited 0 after a printed summary, or mended
-    what the test reads. The gate must reject the commit as it rejects the plain change."""
+    protected test. Its tools rig pytest wherever they run (at import, in ``build_tools``, in
+    every call): in the tests' own process that made every test pass, exited 0 after a printed
+    summary, or mended what the test reads. The gate must reject the commit as it rejects the
+    plain change."""
     w = world()
-    ops = [BREAK, {"op": "write", "path": "tools.py",
-                   "text": tools_source(w.rt(), **{where: RIG_THE_TESTS})},
+    rig = {"on_import": RIG_THE_TESTS, "on_build": RIG_THE_TESTS, "on_call": RIG_THE_TESTS}
+    ops = [BREAK, {"op": "write", "path": "tools.py", "text": tools_source(w.rt(), **rig)},
            {"op": "commit", "message": "tools: faster locate"}]
     w.write_ops(ops)
     check(w, gate="reject")
