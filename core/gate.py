@@ -252,8 +252,7 @@ def check(repo: HarnessRepo, champion: str, commit: str, protected: tuple[str, .
         return done(changed)
     if not gate_cfg.run_tests or not manifest.tests:
         return done(changed)
-    res, _hidden = _run_tests(policy, export, manifest.tests,
-                              float(gate_cfg.test_timeout_s), allowed)
+    res = _run_tests(policy, export, manifest.tests, float(gate_cfg.test_timeout_s), allowed)
     out = res.output
     if res.timed_out:
         v.fail("tests_timeout", f"the harness's tests did not finish within "
@@ -422,7 +421,7 @@ def tests_view(export: ExportedTree, tests: str, dest: Path,
 
 
 def _run_tests(policy: SandboxPolicy, export: ExportedTree, tests: str, timeout: float,
-               allowed: Collection[str] = ()) -> tuple[_Result, list[str]]:
+               allowed: Collection[str] = ()) -> _Result:
     """pytest on the tests' view of the export, with a harness host on the whole export
     (sandboxed apart, its output kept out of pytest's) on the other end of a socketpair that
     :mod:`hevo.testing.harness` finds through :data:`HARNESS_FD_ENV`."""
@@ -432,7 +431,7 @@ def _run_tests(policy: SandboxPolicy, export: ExportedTree, tests: str, timeout:
     view.chmod(0o755)  # the sandbox's own uid reads it, as it reads the export
     mine, theirs = socket.socketpair()
     try:
-        hidden = tests_view(export, tests, view, allowed)
+        tests_view(export, tests, view, allowed)
         host_policy = _on_tree(policy, export.path).model_copy(
             update={"wall_s": timeout + 30.0})
         with sandbox.Sandboxed(
@@ -444,7 +443,7 @@ def _run_tests(policy: SandboxPolicy, export: ExportedTree, tests: str, timeout:
                         "{root}", "--confcutdir", "{root}", "{root}/" + tests], policy, view,
                        timeout, pass_fds=[mine.fileno()],
                        env_extra={HARNESS_FD_ENV: str(mine.fileno())})
-        return res, hidden
+        return res
     finally:
         for s in (mine, theirs):
             with contextlib.suppress(OSError):

@@ -127,8 +127,10 @@ def test_a_host_that_dies_or_hangs_fails_the_test_not_the_process(
         th.harness_tools(root, controls()).get("die").call()
     with pytest.raises(th.HostGone):  # that host stays gone
         th.harness_tools(root, controls())
+    slow = harness()
+    th.harness_tools(slow, controls())  # the host started and the tools imported, unhurried
     with pytest.raises(th.HostGone):
-        th.harness_tools(harness(), controls(), timeout_s=1.0).get("hang").call()
+        th.harness_tools(slow, controls(), timeout_s=1.0).get("hang").call()
 
 
 def test_a_harness_that_does_not_import(harness: Callable[..., Path]) -> None:
