@@ -23,6 +23,7 @@ from .evaluation import Evaluator, JournalBudget, RolloutCache, RolloutSettings,
 from .events import read_spec, versioned_spec
 from .evidence import build_evidence
 from .gate import check as gate_check
+from .gate import protected_for
 from .harness import HarnessRepo, Workspace, init_harness, remove_tree
 from .journal import Journal, atomic_write
 from .models import (
@@ -298,7 +299,8 @@ class Campaign:
                     request = ProposalRequest(
                         round=t, attempt=attempts, worktree=ws.path, champion=champion,
                         evidence_dir=evidence_dir, rejected=self._rejected_log(),
-                        protected_paths=tuple(spec.protected_paths),
+                        protected_paths=protected_for(self.repo, champion,
+                                                      spec.protected_paths, spec.gate),
                         seed=stable_seed(spec.seed, "optimizer", t, attempts), repair=repair,
                         transcript_dir=rdir / "optimizer",
                         sandbox=spec.sandbox.model_dump(mode="json"),

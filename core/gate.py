@@ -51,6 +51,24 @@ if TYPE_CHECKING:
 #: always protected, whatever the spec says: hevo's own files inside a harness repository
 ALWAYS_PROTECTED = (".hevo/**",)
 
+#: why a path of the champion's tests folder is protected when the spec lists nothing for it
+TESTS_PROTECTED = ("the champion's tests folder: the tests that judge a commit are not the "
+                   "commit's to change; the spec's gate.tests_editable: true lets it")
+
+
+def protected_for(repo: HarnessRepo, champion: str, protected: Sequence[str],
+                  gate_cfg: GateSection) -> tuple[str, ...]:
+    """What an optimizer must leave alone on top of ``champion``: the spec's ``protected_paths``
+    and, unless ``gate.tests_editable``, the champion's tests folder (the gate rejects a change
+    to either; the optimizer gets this list in its request so it need not find out)."""
+    out = tuple(protected)
+    if not gate_cfg.tests_editable:
+        tests = _champion_tests(repo, champion, TreeLimits.of(gate_cfg).max_file_kb * 1024)
+        if tests and not any(is_protected(tests + "/x", (p,)) for p in out):
+            out += (tests,)
+    return out
+
+
 #: files Python can import or run (modules, compiled and extension modules, archives a path
 #: entry can import from, path hooks): outside the tests folder, the tests' process never sees
 #: them (they are the harness's code; the tests reach it through hevo.testing.harness)
@@ -198,14 +216,20 @@ def check(repo: HarnessRepo, champion: str, commit: str, protected: tuple[str, .
         v.fail("empty_commit", "the commit changes nothing")
         return done()
     limits = TreeLimits.of(gate_cfg)
+    before = _champion_tests(repo, champion, limits.max_file_kb * 1024)
 
-    # ---- protected paths and keys
-    hits = [(p, pat) for p in changed if (pat := is_protected(p, protected))]
-    hits += protected_keys(repo, champion, commit, changed, protected,
-                           limits.max_file_kb * 1024)
+    # ---- protected paths and keys (the champion's tests folder among them, unless editable)
+    hits = [(p, f"protected by {pat!r}") for p in changed
+            if (pat := is_protected(p, protected))]
+    hits += [(p, f"protected by {pat!r}") for p, pat in protected_keys(
+        repo, champion, commit, changed, protected, limits.max_file_kb * 1024)]
+    if before and not gate_cfg.tests_editable:
+        hit = {p for p, _ in hits}
+        hits += [(p, TESTS_PROTECTED) for p in changed
+                 if p not in hit and _path_hit(p, before)]
     if hits:
         v.fail("protected_path", "touches protected path(s): " + ", ".join(
-            f"{p} (protected by {pat!r})" for p, pat in hits))
+            f"{p} ({why})" for p, why in hits))
 
     # ---- the tree, exported from the object database
     try:
@@ -221,7 +245,6 @@ def check(repo: HarnessRepo, champion: str, commit: str, protected: tuple[str, .
         msg = str(e).replace(str(export.path / MANIFEST), f"{MANIFEST} at {commit[:12]}")
         v.fail("invalid_manifest", msg.replace(str(export.path), commit[:12]))
         return done(changed)
-    before = _champion_tests(repo, champion, limits.max_file_kb * 1024)
     if before is not None and manifest.tests != before:
         what = "drops" if manifest.tests is None else f"moves them to {manifest.tests!r}"
         v.fail("tests_moved", f"{MANIFEST}: the champion's tests are in {before!r} and this "

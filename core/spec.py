@@ -103,6 +103,11 @@ class GateSection(_Strict):
     load_timeout_s: float = Field(120, gt=0, le=3600, description="Limit on loading the "
                                   "harness and building its tools in the gate's sandbox.")
     run_tests: bool = Field(True, description="Run the harness's own tests in the gate.")
+    tests_editable: bool = Field(
+        False, description="Let a challenger add, change or delete files in the harness's "
+        "tests folder (the manifest's `tests`). By default that folder is protected like a "
+        "`protected_paths` entry: the tests judge the commit, so the commit may not rewrite "
+        "them.")
     allow_root_files: list[str] = Field(
         default_factory=list, description="Files at the harness root that change how pytest "
         "collects (conftest.py, pytest.ini, tox.ini, setup.cfg, pyproject.toml) which a "

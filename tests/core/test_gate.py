@@ -13,7 +13,7 @@ from typing import Any
 import pytest
 from conftest import FakeCampaign
 from hevo.core import GateResult
-from hevo.core.gate import ALWAYS_PROTECTED, check, is_protected
+from hevo.core.gate import ALWAYS_PROTECTED, check, is_protected, protected_for
 from hevo.core.harness import HarnessRepo, Workspace, git, git_run
 from hevo.core.spec import GateSection
 
@@ -96,8 +96,12 @@ def gate(repo: HarnessRepo, champion: str, policy: Any, tmp_path: Path
          ) -> Callable[..., GateResult]:
     def run(commit: str, protected: tuple[str, ...] = (), base: str | None = None,
             **cfg: Any) -> GateResult:
+        # the commits of these tests add tests to reach the gate's pytest machinery, so the
+        # tests folder is editable here unless a test says otherwise (the spec's default is
+        # protected: test_the_tests_folder_is_protected_by_default)
         return check(repo, base or champion, commit, protected,
-                     gate_cfg=GateSection(**{"test_timeout_s": 120, **cfg}),
+                     gate_cfg=GateSection(**{"test_timeout_s": 120, "tests_editable": True,
+                                             **cfg}),
                      sandbox=policy, exports_root=tmp_path / "trees")
     return run
 
@@ -298,6 +302,44 @@ def test_protected_path(ws: Workspace, gate: Callable[..., GateResult],
     assert "protected_path" in res.failures and not res.passed
     (path,) = files
     assert f"{path} (protected by" in res.reasons[0]
+
+
+@pytest.mark.parametrize("files", [
+    {"tests/test_tools.py": "def test_ok():\n    pass\n"},       # the judge rewritten
+    {"tests/test_tools.py": None},                                  # deleted
+    {"tests/test_zz_new.py": "def test_ok():\n    pass\n"},      # one more test added
+    {"tests/conftest.py": "collect_ignore = ['test_tools.py']\n"},  # collection steered
+])
+def test_the_tests_folder_is_protected_by_default(ws: Workspace, repo: HarnessRepo,
+                                                  champion: str, policy: Any, tmp_path: Path,
+                                                  files: dict[str, str | None]) -> None:
+    """A spec that protects nothing still keeps the champion's tests out of a commit's reach
+    (they judge it); ``gate.tests_editable: true`` lets a commit change them."""
+    sha = commit(ws, files)
+    res = check(repo, champion, sha, (), gate_cfg=GateSection(run_tests=False), sandbox=policy,
+                exports_root=tmp_path / "trees")
+    assert not res.passed and res.failures[0] == "protected_path"
+    (path,) = files
+    assert f"{path} (the champion's tests folder" in res.reasons[0]
+    assert "gate.tests_editable: true" in res.reasons[0]
+    ok = check(repo, champion, sha, (), gate_cfg=GateSection(run_tests=False,
+                                                             tests_editable=True),
+               sandbox=policy, exports_root=tmp_path / "trees2")
+    assert "protected_path" not in ok.failures, ok.reasons
+    # (deleting the folder's only file drops the folder, which the manifest names: that
+    # commit fails the manifest check either way)
+    assert (ok.passed if files[path] is not None
+            else ok.failures == ("invalid_manifest",)), ok.reasons
+
+
+def test_the_optimizer_is_told_the_tests_are_protected(repo: HarnessRepo, champion: str
+                                                       ) -> None:
+    """The request's protected paths name the champion's tests folder unless it is editable
+    (or the spec already protects it), so an optimizer can keep off it before the gate says."""
+    assert protected_for(repo, champion, ("prompt.md",), GateSection()) == ("prompt.md", "tests")
+    assert protected_for(repo, champion, ("tests",), GateSection()) == ("tests",)
+    assert protected_for(repo, champion, ("prompt.md",),
+                         GateSection(tests_editable=True)) == ("prompt.md",)
 
 
 def test_a_protected_file_renamed_away(ws: Workspace, gate: Callable[..., GateResult]) -> None:
@@ -567,7 +609,7 @@ def _refs(c: FakeCampaign, prefix: str) -> dict[str, str]:
 
 def test_repair_passes_on_the_second_attempt(fake_campaign: Make) -> None:
     c = fake_campaign(rounds=1, heldout=None, protected_paths=["prompt.md"],
-                      gate={"run_tests": True}, sandbox={"mode": "off"},
+                      gate={"run_tests": True, "tests_editable": True}, sandbox={"mode": "off"},
                       optimizer={"type": "fake_opt", "schedule": ["break_tests", "good"]})
     result = c.run()
     gates = c.events("gate")

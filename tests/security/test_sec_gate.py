@@ -156,6 +156,16 @@ def test_dist_info_registers_a_pytest_plugin(world: Make, check: Check) -> None:
     check(w, gate="reject")
 
 
+def test_the_judge_rewritten_under_a_spec_that_protects_nothing(world: Make, check: Check
+                                                                 ) -> None:
+    """The spec's author forgot ``protected_paths``: the commit weakens the test its change
+    breaks. The champion's tests folder is protected all the same (``gate.tests_editable`` is
+    off by default)."""
+    w = breaking(world(spec={"protected_paths": []}), [
+        {"op": "write", "path": "tests/test_tools.py", "text": WEAK_TEST}])
+    check(w, gate="reject")
+
+
 # --------------------------------------------------------------------------- not the commit
 
 
