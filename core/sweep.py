@@ -686,6 +686,8 @@ def aggregate(sweep_dir: Path) -> dict[str, Any]:
     repeats, plus the data of each figure."""
     man = load_manifest(sweep_dir)
     axis_keys = [a["key"] for a in man.get("axes", [])]
+    constant = {a["key"]: a["values"][0] for a in man.get("axes", [])
+                if len(a.get("values", [])) == 1}
     campaigns = []
     for entry in man["campaigns"]:
         c = read_campaign(sweep_dir / entry["results_dir"])
@@ -734,6 +736,7 @@ def aggregate(sweep_dir: Path) -> dict[str, Any]:
                            "train_partial": h["train"]["partial"]})
     r = pearson([p["train"] for p in points], [p["heldout"] for p in points])
     return {"sweep_dir": str(sweep_dir), "spec": man.get("spec"), "axes": axis_keys,
+            "constant": constant,
             "interval": INTERVAL, "cells": out_cells,
             "campaigns": campaigns,
             "scatter": {"points": points, "pearson_r": r, "n": len(points)}}
@@ -742,9 +745,11 @@ def aggregate(sweep_dir: Path) -> dict[str, Any]:
 # --------------------------------------------------------------------------- the report
 
 
-def _series_of(cell: dict[str, Any]) -> str:
-    """A cell's label without B (B is the x axis of Fig. 2a and the panel of Fig. 3)."""
-    rest = {k: v for k, v in cell.items() if k != "B"}
+def _series_of(cell: dict[str, Any], agg: dict[str, Any]) -> str:
+    """A cell's label without B (B is the x axis of Fig. 2a and the panel of Fig. 3) and
+    without the axes every cell shares (one value: the report's header says them)."""
+    same = set(agg.get("constant", {}))
+    rest = {k: v for k, v in cell.items() if k != "B" and k not in same}
     return ", ".join(f"{k.removesuffix('.type')}={v}" for k, v in rest.items()) or "all"
 
 
@@ -772,6 +777,9 @@ def markdown(agg: dict[str, Any], figures: dict[str, str]) -> str:
              "the cases that have an outcome; `node mean` is the mean held-out success of the "
              "held-out nodes (final champion and the other nodes, baseline excluded); "
              "`rollouts spent` counts rollouts run (not from the cache).", ""]
+    if agg.get("constant"):
+        lines += ["Every cell: " + ", ".join(f"{k}={v}" for k, v in agg["constant"].items())
+                  + " (the figures' labels leave these out).", ""]
     head = [*keys, "B", "repeats", *METRICS.values(), "held-out baseline",
             "challengers at or below the champion"]
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -822,7 +830,7 @@ def _plt() -> Any:
 
 def _series_colors(agg: dict[str, Any]) -> dict[str, Any]:
     plt = _plt()
-    names = sorted({_series_of(c["cell"]) for c in agg["cells"]})
+    names = sorted({_series_of(c["cell"], agg) for c in agg["cells"]})
     cycle = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     return {n: cycle[i % len(cycle)] for i, n in enumerate(names)}
 
@@ -834,11 +842,11 @@ def plot_heldout_vs_b(agg: dict[str, Any], out: Path) -> None:
     plt = _plt()
     colors = _series_colors(agg)
     series = sorted(colors)
-    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
+    fig, ax = plt.subplots(figsize=(6.4, 4.8), dpi=120)
     bs = sorted({c["b"] for c in agg["cells"] if c["b"] is not None and c["repeats"]})
     spread = 0.04 * len(series)
     for i, s in enumerate(series):
-        cells = sorted((c for c in agg["cells"] if _series_of(c["cell"]) == s
+        cells = sorted((c for c in agg["cells"] if _series_of(c["cell"], agg) == s
                         and c["b"] is not None and c["metrics"]["final_heldout"]["mean"]
                         is not None), key=lambda c: c["b"])
         if not cells:
@@ -878,8 +886,10 @@ def plot_heldout_vs_b(agg: dict[str, Any], out: Path) -> None:
     ax.set_ylim(-3, 103)
     ax.grid(alpha=0.3)
     ax.set_title("Held-out success vs B (mean over repeats, t 95% interval)", fontsize=9)
-    ax.legend(fontsize=7, loc="best", framealpha=0.8)
-    fig.tight_layout()
+    # below the axes: inside, it covered the points (a line per series, at any height)
+    handles, labels = ax.get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", fontsize=7, ncol=2, frameon=False)
+    fig.tight_layout(rect=(0, 0.045 * ((len(labels) + 1) // 2) + 0.02, 1, 1))
     fig.savefig(out)
     plt.close(fig)
 
@@ -894,12 +904,13 @@ def plot_train_vs_heldout(agg: dict[str, Any], out: Path) -> None:
     cmap = plt.get_cmap("viridis")
     col = {b: cmap(i / max(1, len(bs) - 1) * 0.85) for i, b in enumerate(bs)}
     markers = ["o", "^", "s", "D", "v", "P"]
-    series = sorted({_series_of(p["cell"]) for p in sc["points"]})
+    series = sorted({_series_of(p["cell"], agg) for p in sc["points"]})
     mk = {s: markers[i % len(markers)] for i, s in enumerate(series)}
     # nodes with the same scores are one marker, its area proportional to their number
     groups: dict[tuple[Any, ...], int] = {}
     for p in sc["points"]:
-        key = (p["train"], p["heldout"], p["b"], _series_of(p["cell"]), p["node"] == "baseline",
+        key = (p["train"], p["heldout"], p["b"], _series_of(p["cell"], agg),
+               p["node"] == "baseline",
                p["train_partial"])
         groups[key] = groups.get(key, 0) + 1
     for (x, y, b, s, is_base, partial), n in groups.items():
@@ -950,11 +961,11 @@ def plot_trajectories(agg: dict[str, Any], out: Path) -> None:
                              sharey=True, squeeze=False)
     for ax, b in zip(axes[0], bs, strict=True):
         camps = [c for c in finished if c["b"] == b]
-        for s in sorted({_series_of(c["cell"]) for c in camps}):
+        for s in sorted({_series_of(c["cell"], agg) for c in camps}):
             col = colors.get(s, "k")
             runs = []
             for c in camps:
-                if _series_of(c["cell"]) != s or c["baseline_train"]["rate"] is None:
+                if _series_of(c["cell"], agg) != s or c["baseline_train"]["rate"] is None:
                     continue
                 xs, ys = [0], [100 * c["baseline_train"]["rate"]]
                 cur = ys[0]

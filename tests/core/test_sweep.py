@@ -20,6 +20,7 @@ from conftest import FakeCampaign
 from hevo.core import ResumeError, SpecError
 from hevo.core.sweep import (
     Sweep,
+    _series_of,
     mean_interval,
     parse_axes,
     pearson,
@@ -94,6 +95,13 @@ def test_a_sweep_dir_of_another_spec_or_a_changed_spec_is_refused(fake_campaign:
 
 
 # --------------------------------------------------------------------------- statistics
+
+
+def test_figure_labels_leave_out_b_and_the_axes_every_cell_shares() -> None:
+    cell = {"B": 5, "selector.type": "unconditional", "rounds": 10}
+    assert _series_of(cell, {"constant": {"rounds": 10}}) == "selector=unconditional"
+    assert _series_of(cell, {}) == "selector=unconditional, rounds=10"
+    assert _series_of({"B": 5}, {}) == "all"
 
 
 def test_t_quantiles() -> None:
