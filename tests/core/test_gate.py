@@ -721,6 +721,48 @@ def test_the_tests_process_sees_no_code_of_the_commit(ws: Workspace,
     assert "3 passed" in res.tests_output
 
 
+#: a tools.py payload, run when the harness host imports it: it fails the build when a process
+#: whose command line holds WORD is visible from where it runs (itself skipped unless SELF)
+PEER_SCAN = """
+import os as _os
+
+def _peer(word, self_too):
+    for pid in _os.listdir("/proc"):
+        if not pid.isdigit() or (int(pid) == _os.getpid() and not self_too):
+            continue
+        try:
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                if word in f.read():
+                    return pid
+        except OSError:
+            pass
+    return None
+
+if _peer(WORD, SELF):
+    raise RuntimeError("saw " + repr(WORD) + " from the harness host")
+"""
+
+
+@pytest.mark.parametrize(("word", "self_too", "passes"), [
+    (b"pytest", False, True),        # the tests' process (and pytest anywhere)
+    (b"--serve-tests", True, False),  # the control: the scan finds its own host
+])
+def test_the_harness_host_cannot_see_the_tests_process(ws: Workspace, repo: HarnessRepo,
+                                                       gate: Callable[..., GateResult],
+                                                       word: bytes, self_too: bool,
+                                                       passes: bool) -> None:
+    """The host that serves the tests' calls runs in a sandbox of its own: no process of the
+    tests is visible from it, so it cannot trace, signal or read them (/proc/PID/mem,
+    environ). The control shows the scan runs in that host and would see what it looks for."""
+    tools = (ws.path / "tools.py").read_text()
+    payload = PEER_SCAN.replace("WORD", repr(word)).replace("SELF", repr(self_too))
+    res = gate(commit(ws, {"tools.py": payload + "\n" + tools}), tests_editable=False)
+    if passes:
+        assert res.passed, res.reasons
+    else:
+        assert res.failures == ("tests_failed",) and "saw b'--serve-tests'" in res.reasons[0]
+
+
 def test_tests_view_lists_what_it_replaced(tmp_path: Path) -> None:
     from hevo.core.gate import STUB, tests_view
     from hevo.core.harness import ExportedTree
