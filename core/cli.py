@@ -87,7 +87,7 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--out", type=Path, default=None, help="default RESULTS_DIR/eval")
 
     rep = sub.add_parser("report", help="tables and plots of one or more run directories, or "
-                         "the aggregates and figures of a sweep directory")
+                         "the aggregates and figures of one or more sweep directories of a spec")
     rep.add_argument("run_dirs", type=Path, nargs="+", metavar="RUN_DIR|SWEEP_DIR")
     rep.add_argument("--out", type=Path, default=None,
                      help="where to write (default: RUN_DIR/report/, or ./report for several)")
@@ -289,10 +289,12 @@ def cmd_report(args: argparse.Namespace) -> int:
         from .errors import HevoError
         from .sweep import report as sweep_report
 
-        if len(args.run_dirs) > 1:
-            raise HevoError(f"{sweeps[0]} is a sweep directory: report it alone (hevo report "
-                            "SWEEP_DIR); its campaigns are aggregated there")
-        sweep_report(args.run_dirs[0], args.out)
+        if len(sweeps) < len(args.run_dirs):
+            other = next(d for d in args.run_dirs if d not in sweeps)
+            raise HevoError(f"{sweeps[0]} is a sweep directory and {other} is not: report "
+                            "sweeps alone or together (hevo report SWEEP_DIR [SWEEP_DIR ...] "
+                            "--out DIR); a sweep's campaigns are aggregated there")
+        sweep_report(args.run_dirs if len(args.run_dirs) > 1 else args.run_dirs[0], args.out)
         return 0
     if args.html:
         from .html_report import print_summary, write_html_report

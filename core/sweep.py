@@ -681,16 +681,48 @@ def _cell_key(cell: dict[str, Any]) -> str:
     return json.dumps(cell, sort_keys=True, default=str)
 
 
-def aggregate(sweep_dir: Path) -> dict[str, Any]:
+def _merged_manifest(sweep_dirs: Sequence[Path]) -> dict[str, Any]:
+    """One manifest over several sweeps of the same spec (a sweep extended by another with other
+    cells: more selection rules at one B, say): the axes' values united, every campaign's
+    ``results_dir`` made absolute. Refused when the specs differ or when two sweeps hold the
+    same cell with the same seed (one campaign counted twice is not a repeat)."""
+    mans = [load_manifest(d) for d in sweep_dirs]
+    spec = mans[0].get("spec")
+    for d, m in zip(sweep_dirs, mans, strict=True):
+        if m.get("spec") != spec:
+            raise HevoError(f"{d} is a sweep of {m.get('spec')}, {sweep_dirs[0]} of {spec}: "
+                            "report sweeps of one spec together (or each alone)")
+    axes: dict[str, list[Any]] = {}
+    seen: dict[tuple[str, Any], Path] = {}
+    campaigns = []
+    for d, m in zip(sweep_dirs, mans, strict=True):
+        for a in m.get("axes", []):
+            vals = axes.setdefault(a["key"], [])
+            vals += [v for v in a.get("values", []) if v not in vals]
+        for e in m["campaigns"]:
+            key = (_cell_key(e["cell"]), e["seed"])
+            if key in seen:
+                raise HevoError(f"{d} and {seen[key]} both hold the cell {e['cell']} with seed "
+                                f"{e['seed']}: the same campaign twice, not two repeats; fix: "
+                                "report one of them")
+            seen[key] = d
+            campaigns.append({**e, "results_dir": str(d / e["results_dir"])})
+    return {"spec": spec, "axes": [{"key": k, "values": v} for k, v in axes.items()],
+            "campaigns": campaigns}
+
+
+def aggregate(sweep_dir: Path | Sequence[Path]) -> dict[str, Any]:
     """The sweep's numbers: per campaign (from its journal) and per cell over its finished
-    repeats, plus the data of each figure."""
-    man = load_manifest(sweep_dir)
+    repeats, plus the data of each figure. Several sweep directories of one spec are reported
+    as one sweep (:func:`_merged_manifest`)."""
+    dirs = [sweep_dir] if isinstance(sweep_dir, Path) else list(sweep_dir)
+    man = load_manifest(dirs[0]) if len(dirs) == 1 else _merged_manifest(dirs)
     axis_keys = [a["key"] for a in man.get("axes", [])]
     constant = {a["key"]: a["values"][0] for a in man.get("axes", [])
                 if len(a.get("values", [])) == 1}
     campaigns = []
     for entry in man["campaigns"]:
-        c = read_campaign(sweep_dir / entry["results_dir"])
+        c = read_campaign(dirs[0] / entry["results_dir"])
         c.update({"cell": entry["cell"], "repeat": entry["repeat"],
                   "manifest_seed": entry["seed"], "name": c["name"] or entry["name"]})
         campaigns.append(c)
@@ -735,7 +767,8 @@ def aggregate(sweep_dir: Path) -> dict[str, Any]:
                            "train": h["train"]["rate"], "heldout": h["rate"],
                            "train_partial": h["train"]["partial"]})
     r = pearson([p["train"] for p in points], [p["heldout"] for p in points])
-    return {"sweep_dir": str(sweep_dir), "spec": man.get("spec"), "axes": axis_keys,
+    return {"sweep_dir": ", ".join(str(d) for d in dirs), "sweep_dirs": [str(d) for d in dirs],
+            "spec": man.get("spec"), "axes": axis_keys,
             "constant": constant,
             "interval": INTERVAL, "cells": out_cells,
             "campaigns": campaigns,
@@ -772,7 +805,9 @@ def _fmt(m: dict[str, Any], pct: bool) -> str:
 
 def markdown(agg: dict[str, Any], figures: dict[str, str]) -> str:
     keys = [k for k in agg["axes"] if k != "B"]  # B has its own column
-    lines = ["# hevo sweep report", "", f"Sweep `{agg['sweep_dir']}` of `{agg['spec']}`.", "",
+    dirs = agg.get("sweep_dirs") or [agg["sweep_dir"]]
+    lines = ["# hevo sweep report", "", ("Sweep " if len(dirs) == 1 else "Sweeps ")
+             + ", ".join(f"`{d}`" for d in dirs) + f" of `{agg['spec']}`.", "",
              f"Per cell: mean over finished repeats and its {INTERVAL}. Rates are successes over "
              "the cases that have an outcome; `node mean` is the mean held-out success of the "
              "held-out nodes (final champion and the other nodes, baseline excluded); "
@@ -1030,14 +1065,19 @@ FIGURES = {
 }
 
 
-def report(sweep_dir: Path, out: Path | None = None, say: Callable[[str], None] = print) -> Path:
-    """``hevo report SWEEP_DIR``: ``OUT/sweep.md``, ``OUT/sweep.json`` and the three figures
-    (default OUT: SWEEP_DIR/report)."""
-    agg = aggregate(sweep_dir)
+def report(sweep_dir: Path | Sequence[Path], out: Path | None = None,
+           say: Callable[[str], None] = print) -> Path:
+    """``hevo report SWEEP_DIR [SWEEP_DIR ...]``: ``OUT/sweep.md``, ``OUT/sweep.json`` and the
+    three figures (default OUT: SWEEP_DIR/report; with several sweeps, ``--out`` is needed)."""
+    dirs = [sweep_dir] if isinstance(sweep_dir, Path) else list(sweep_dir)
+    if len(dirs) > 1 and out is None:
+        raise HevoError("several sweep directories are reported together into one folder: "
+                        "name it with --out")
+    agg = aggregate(dirs)
     if not any(c["finished"] for c in agg["campaigns"]):
-        raise HevoError(f"{sweep_dir}: no campaign of this sweep has finished yet; nothing to "
-                        "report (run the sweep to continue it)")
-    out = out or sweep_dir / "report"
+        raise HevoError(f"{', '.join(map(str, dirs))}: no campaign of this sweep has finished "
+                        "yet; nothing to report (run the sweep to continue it)")
+    out = out or dirs[0] / "report"
     out.mkdir(parents=True, exist_ok=True)
     figures = {}
     for title, (name, fn) in FIGURES.items():

@@ -357,6 +357,41 @@ def test_sweep_killed_resumed_and_reported(fake_campaign: Make, tmp_path: Path) 
         h, w, _ = mpimg.imread(path).shape
         assert h > 300 and w > 300
         assert f"]({png})" in md
+    _split_sweeps_report_as_one(sw, man, agg, env)
+
+
+def _split_sweeps_report_as_one(sw: Path, man: dict[str, Any], whole: dict[str, Any],
+                                env: dict[str, str]) -> None:
+    """The sweep's campaigns as two sweeps of one spec (one per selection rule, as a sweep
+    extended by another would be): reported together, they give the whole sweep's cells."""
+    parts = []
+    for rule in ("champion_challenger", "unconditional"):
+        d = sw.parent / f"part-{rule}"
+        d.mkdir()
+        mine = [{**e, "results_dir": str(sw / e["results_dir"])} for e in man["campaigns"]
+                if e["cell"]["selector.type"] == rule]
+        axes = [{**a, "values": [rule]} if a["key"] == "selector.type" else a
+                for a in man["axes"]]
+        (d / "sweep.json").write_text(json.dumps({**man, "axes": axes, "campaigns": mine}))
+        parts.append(d)
+    out = sw.parent / "merged"
+    rep = subprocess.run(_cmd("report", *parts, "--out", out), capture_output=True, text=True,
+                         timeout=600, env=env)
+    assert rep.returncode == 0, rep.stdout + rep.stderr
+    merged = json.loads((out / "sweep.json").read_text())
+    assert sorted(merged["axes"]) == sorted(whole["axes"])
+    key = json.dumps
+    assert sorted(key(c, sort_keys=True) for c in merged["cells"]) == \
+        sorted(key(c, sort_keys=True) for c in whole["cells"])
+    assert merged["scatter"]["pearson_r"] == whole["scatter"]["pearson_r"]
+    assert {c["name"] for c in merged["campaigns"]} == {c["name"] for c in whole["campaigns"]}
+    # the same campaign twice is refused, and so are several sweeps without --out
+    twice = subprocess.run(_cmd("report", parts[0], parts[0], "--out", out),
+                           capture_output=True, text=True, timeout=600, env=env)
+    assert twice.returncode != 0 and "the same campaign twice" in twice.stdout + twice.stderr
+    bare = subprocess.run(_cmd("report", *parts), capture_output=True, text=True, timeout=600,
+                          env=env)
+    assert bare.returncode != 0 and "--out" in bare.stdout + bare.stderr
 
 
 @pytest.mark.slow
