@@ -706,7 +706,7 @@ def _merged_manifest(sweep_dirs: Sequence[Path]) -> dict[str, Any]:
                                 f"{e['seed']}: the same campaign twice, not two repeats; fix: "
                                 "report one of them")
             seen[key] = d
-            campaigns.append({**e, "results_dir": str(d / e["results_dir"])})
+            campaigns.append({**e, "results_dir": str((d / e["results_dir"]).absolute())})
     return {"spec": spec, "axes": [{"key": k, "values": v} for k, v in axes.items()],
             "campaigns": campaigns}
 

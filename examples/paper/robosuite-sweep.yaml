@@ -4,7 +4,7 @@
 # of the time, steps twice as wide), so that some revisions are regressions. Full evaluations
 # (early_stop off) so a rejected challenger's score on all B cases is known, as in the paper.
 # A study over B and the selection rule (the larger of the two docs/replication.md ran):
-#   hevo sweep examples/paper/robosuite-sweep.yaml --set B=5,10 \
+#   hevo sweep examples/paper/robosuite-sweep.yaml --set B=5,10,20 \
 #       --set selector.type=champion_challenger,unconditional --set rounds=10 \
 #       --set heldout.seeds.count=10 --repeats 3 -j 2 --out runs/rs-sweep-t10
 #   hevo report runs/rs-sweep-t10

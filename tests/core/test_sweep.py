@@ -375,8 +375,9 @@ def _split_sweeps_report_as_one(sw: Path, man: dict[str, Any], whole: dict[str, 
         (d / "sweep.json").write_text(json.dumps({**man, "axes": axes, "campaigns": mine}))
         parts.append(d)
     out = sw.parent / "merged"
-    rep = subprocess.run(_cmd("report", *parts, "--out", out), capture_output=True, text=True,
-                         timeout=600, env=env)
+    # named relative to where hevo runs, as a user types them
+    rep = subprocess.run(_cmd("report", *(p.name for p in parts), "--out", out),
+                         capture_output=True, text=True, timeout=600, env=env, cwd=sw.parent)
     assert rep.returncode == 0, rep.stdout + rep.stderr
     merged = json.loads((out / "sweep.json").read_text())
     assert sorted(merged["axes"]) == sorted(whole["axes"])
