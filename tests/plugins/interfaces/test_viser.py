@@ -290,9 +290,11 @@ def test_one_frame_per_picture_and_none_between(iface: ViserInterface, sim: Any)
         c.close()
 
 
-def test_the_layered_picture_is_the_full_draw(iface: ViserInterface, sim: Any) -> None:
+def test_the_layered_picture_is_the_full_draw(iface: ViserInterface, sim: Any,
+                                              tmp_path: Path) -> None:
     """The cached cloud layer with the grippers drawn over it gives the pixels that drawing
-    everything gives."""
+    everything gives. On a failure the two pictures and their difference are kept in the
+    test's tmp_path, and the message says where the differing pixels lie."""
     scene = sim.open(Case(task="lift", seed=6))
     c = iface.open(scene)
     try:
@@ -308,7 +310,14 @@ def test_the_layered_picture_is_the_full_draw(iface: ViserInterface, sim: Any) -
                             static_version=stage.static_version, static_names=())
         full = decode(data)
         diff = np.abs(full.astype(int) - layered.astype(int)).sum(-1)
-        assert (diff > 0).mean() < 0.001, f"{int((diff > 0).sum())} pixels differ"
+        if (diff > 0).mean() >= 0.001:
+            ys, xs = np.nonzero(diff)
+            for name, img in (("layered", layered[:, :, ::-1]), ("full", full[:, :, ::-1]),
+                              ("diff", np.clip(diff, 0, 255).astype(np.uint8))):
+                cv2.imwrite(str(tmp_path / f"{name}.png"), img)
+            pytest.fail(f"{len(ys)} pixels differ (of {diff.size}), in x {xs.min()}-{xs.max()}, "
+                        f"y {ys.min()}-{ys.max()}, largest difference {int(diff.max())}; "
+                        f"pictures in {tmp_path}")
         assert magenta(layered).sum() > 50
     finally:
         c.close()
