@@ -1051,7 +1051,11 @@ def plot_trajectories(agg: dict[str, Any], out: Path) -> None:
     fig.legend(list(handles.values()), list(handles), loc="lower center", fontsize=7,
                ncol=(ncol := 3 if width >= 9 else 2), frameon=False)
     rows = (len(handles) + ncol - 1) // ncol
-    fig.tight_layout(rect=(0, 0.07 * rows, 1, 1))
+    # the legend's rows below the panels make the figure taller, not the panels shorter (four
+    # rules' legend would squeeze them until the y label no longer fits)
+    legend_in = 0.18 * rows + 0.12
+    fig.set_size_inches(width, 3.3 + legend_in)
+    fig.tight_layout(rect=(0, legend_in / (3.3 + legend_in), 1, 1))
     fig.savefig(out)
     plt.close(fig)
 
