@@ -31,7 +31,7 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -718,8 +718,17 @@ def aggregate(sweep_dir: Path | Sequence[Path]) -> dict[str, Any]:
     dirs = [sweep_dir] if isinstance(sweep_dir, Path) else list(sweep_dir)
     man = load_manifest(dirs[0]) if len(dirs) == 1 else _merged_manifest(dirs)
     axis_keys = [a["key"] for a in man.get("axes", [])]
+    # one value, set by every cell (in sweeps reported together, an axis one of them set to a
+    # single value is not constant where the other left it to the spec)
     constant = {a["key"]: a["values"][0] for a in man.get("axes", [])
-                if len(a.get("values", [])) == 1}
+                if len(a.get("values", [])) == 1
+                and all(a["key"] in e["cell"] for e in man["campaigns"])}
+    # an axis a merged sweep's cell does not set: the value its campaigns ran with (their spec's)
+    spec_values: dict[str, Any] = {}
+    for key in axis_keys:
+        entry = next((e for e in man["campaigns"] if key not in e["cell"]), None)
+        if key != "B" and entry is not None:
+            spec_values[key] = _spec_value(dirs[0] / entry["results_dir"], key)
     campaigns = []
     for entry in man["campaigns"]:
         c = read_campaign(dirs[0] / entry["results_dir"])
@@ -769,7 +778,7 @@ def aggregate(sweep_dir: Path | Sequence[Path]) -> dict[str, Any]:
     r = pearson([p["train"] for p in points], [p["heldout"] for p in points])
     return {"sweep_dir": ", ".join(str(d) for d in dirs), "sweep_dirs": [str(d) for d in dirs],
             "spec": man.get("spec"), "axes": axis_keys,
-            "constant": constant,
+            "constant": constant, "spec_values": spec_values,
             "interval": INTERVAL, "cells": out_cells,
             "campaigns": campaigns,
             "scatter": {"points": points, "pearson_r": r, "n": len(points)}}
@@ -778,12 +787,61 @@ def aggregate(sweep_dir: Path | Sequence[Path]) -> dict[str, Any]:
 # --------------------------------------------------------------------------- the report
 
 
+def _spec_value(run_dir: Path, key: str) -> Any:
+    """The value of the dotted ``key`` in the campaign's resolved spec (``spec.json``); None
+    where the spec does not set it (the plugin's default applies) or cannot be read."""
+    try:
+        node: Any = json.loads((run_dir / "spec.json").read_text())
+    except (OSError, ValueError):
+        return None
+    for part in key.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return None
+        node = node[part]
+    return node
+
+
+def _unset(agg: dict[str, Any], key: str, *, mark: bool) -> str:
+    """How a report names an axis value a cell of a merged sweep does not set."""
+    v = agg.get("spec_values", {}).get(key)
+    if v is None:
+        return "default"
+    return f"{v} (spec)" if mark else str(v)
+
+
 def _series_of(cell: dict[str, Any], agg: dict[str, Any]) -> str:
     """A cell's label without B (B is the x axis of Fig. 2a and the panel of Fig. 3) and
-    without the axes every cell shares (one value: the report's header says them)."""
+    without the axes every cell shares (one value: the report's header says them). An axis the
+    cell does not set (a merged sweep's) is labelled with the spec's value."""
     same = set(agg.get("constant", {}))
-    rest = {k: v for k, v in cell.items() if k != "B" and k not in same}
-    return ", ".join(f"{k.removesuffix('.type')}={v}" for k, v in rest.items()) or "all"
+    full = {**cell, **{k: _unset(agg, k, mark=False) for k in agg.get("spec_values", {})
+                       if k not in cell}}
+    rest = {k: v for k, v in full.items() if k != "B" and k not in same}
+    return ", ".join(f"{_short(k, rest)}={v}" for k, v in rest.items()) or "all"
+
+
+def _short(key: str, keys: Iterable[str]) -> str:
+    """An axis as a figure names it: its last part (``step_scale`` for
+    ``optimizer.step_scale``, ``selector`` for ``selector.type``) unless another axis ends the
+    same (``train.seeds.count`` and ``heldout.seeds.count`` keep their paths)."""
+    def last(k: str) -> str:
+        return k.removesuffix(".type").rsplit(".", 1)[-1]
+    if any(last(o) == last(key) for o in keys if o != key):
+        return key.removesuffix(".type")
+    return last(key)
+
+
+def _legend_below(fig: Any, handles: list[Any], labels: list[str], panels_h: float) -> None:
+    """The figure's legend under its panels, in as many columns as its longest label lets fit
+    (at most 3); the figure grows by the legend's rows, so the panels keep ``panels_h`` inches."""
+    width = float(fig.get_size_inches()[0])
+    longest = max((len(x) for x in labels), default=1) + 6  # the handle and the gap
+    ncol = max(1, min(3, len(labels), int(width * 19 // longest)))
+    fig.legend(handles, labels, loc="lower center", fontsize=7, ncol=ncol, frameon=False)
+    rows = -(-len(labels) // ncol)
+    legend_in = 0.18 * rows + 0.12
+    fig.set_size_inches(width, panels_h + legend_in)
+    fig.tight_layout(rect=(0, legend_in / (panels_h + legend_in), 1, 1))
 
 
 def _pct(x: float | None) -> str:
@@ -815,12 +873,17 @@ def markdown(agg: dict[str, Any], figures: dict[str, str]) -> str:
     if agg.get("constant"):
         lines += ["Every cell: " + ", ".join(f"{k}={v}" for k, v in agg["constant"].items())
                   + " (the figures' labels leave these out).", ""]
+    if agg.get("spec_values"):
+        lines += ["Of sweeps reported together, a cell whose sweep did not set an axis shows the "
+                  "value its campaigns ran with: `(spec)` the spec's, `default` the plugin's "
+                  "default.", ""]
     head = [*keys, "B", "repeats", *METRICS.values(), "held-out baseline",
             "challengers at or below the champion"]
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for cell in agg["cells"]:
         m = cell["metrics"]
-        row = [str(cell["cell"].get(k, "-")) for k in keys]
+        row = [str(cell["cell"][k]) if k in cell["cell"] else _unset(agg, k, mark=True)
+               for k in keys]
         row += [str(cell["b"]), str(cell["repeats"])
                 + (f" (+{len(cell['unfinished'])} unfinished)" if cell["unfinished"] else "")]
         row += [_fmt(m["final_train"], True), _fmt(m["final_heldout"], True),
@@ -923,8 +986,7 @@ def plot_heldout_vs_b(agg: dict[str, Any], out: Path) -> None:
     ax.set_title("Held-out success vs B (mean over repeats, t 95% interval)", fontsize=9)
     # below the axes: inside, it covered the points (a line per series, at any height)
     handles, labels = ax.get_legend_handles_labels()
-    fig.legend(handles, labels, loc="lower center", fontsize=7, ncol=2, frameon=False)
-    fig.tight_layout(rect=(0, 0.045 * ((len(labels) + 1) // 2) + 0.02, 1, 1))
+    _legend_below(fig, handles, labels, 4.2)
     fig.savefig(out)
     plt.close(fig)
 
@@ -1048,14 +1110,9 @@ def plot_trajectories(agg: dict[str, Any], out: Path) -> None:
     handles["promoted challenger"] = Line2D([], [], marker="^", color="k", ls="")
     handles["rejected challenger"] = Line2D([], [], marker="x", color="k", ls="")
     handles["baseline (mean)"] = Line2D([], [], ls=":", color="k")
-    fig.legend(list(handles.values()), list(handles), loc="lower center", fontsize=7,
-               ncol=(ncol := 3 if width >= 9 else 2), frameon=False)
-    rows = (len(handles) + ncol - 1) // ncol
     # the legend's rows below the panels make the figure taller, not the panels shorter (four
     # rules' legend would squeeze them until the y label no longer fits)
-    legend_in = 0.18 * rows + 0.12
-    fig.set_size_inches(width, 3.3 + legend_in)
-    fig.tight_layout(rect=(0, legend_in / (3.3 + legend_in), 1, 1))
+    _legend_below(fig, list(handles.values()), list(handles), 3.3)
     fig.savefig(out)
     plt.close(fig)
 

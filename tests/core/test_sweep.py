@@ -21,6 +21,8 @@ from hevo.core import ResumeError, SpecError
 from hevo.core.sweep import (
     Sweep,
     _series_of,
+    _spec_value,
+    _unset,
     mean_interval,
     parse_axes,
     pearson,
@@ -102,6 +104,29 @@ def test_figure_labels_leave_out_b_and_the_axes_every_cell_shares() -> None:
     assert _series_of(cell, {"constant": {"rounds": 10}}) == "selector=unconditional"
     assert _series_of(cell, {}) == "selector=unconditional, rounds=10"
     assert _series_of({"B": 5}, {}) == "all"
+    # an axis is named by its last part unless another ends the same
+    two = {"train.seeds.count": 3, "heldout.seeds.count": 5, "optimizer.step_scale": 2.0}
+    assert _series_of(two, {}) == ("train.seeds.count=3, heldout.seeds.count=5, "
+                                   "step_scale=2.0")
+
+
+def test_an_axis_a_merged_cell_does_not_set_is_named_by_the_spec_s_value(tmp_path: Path
+                                                                          ) -> None:
+    """Sweeps reported together where one set an axis the other left to the spec: the other's
+    cells show the value their campaigns ran with, not a blank."""
+    (tmp_path / "spec.json").write_text(json.dumps(
+        {"optimizer": {"type": "mutate", "expected_direction_prob": 0.35}}))
+    assert _spec_value(tmp_path, "optimizer.expected_direction_prob") == 0.35
+    assert _spec_value(tmp_path, "optimizer.harm_scale") is None  # the plugin's default
+    assert _spec_value(tmp_path / "nowhere", "optimizer.type") is None
+    agg = {"constant": {}, "spec_values": {"optimizer.expected_direction_prob": 0.35,
+                                           "optimizer.harm_scale": None}}
+    cell = {"B": 20, "selector.type": "unconditional"}
+    assert _series_of(cell, agg) == ("selector=unconditional, expected_direction_prob=0.35, "
+                                     "harm_scale=default")
+    assert _unset(agg, "optimizer.expected_direction_prob", mark=True) == "0.35 (spec)"
+    set_here = {**cell, "optimizer.expected_direction_prob": 0.75}
+    assert "expected_direction_prob=0.75" in _series_of(set_here, agg)
 
 
 def test_t_quantiles() -> None:
