@@ -816,7 +816,9 @@ def _series_of(cell: dict[str, Any], agg: dict[str, Any]) -> str:
     same = set(agg.get("constant", {}))
     full = {**cell, **{k: _unset(agg, k, mark=False) for k in agg.get("spec_values", {})
                        if k not in cell}}
-    rest = {k: v for k, v in full.items() if k != "B" and k not in same}
+    order = [k for k in agg.get("axes", []) if k in full] + [k for k in full
+                                                             if k not in agg.get("axes", [])]
+    rest = {k: full[k] for k in order if k != "B" and k not in same}
     return ", ".join(f"{_short(k, rest)}={v}" for k, v in rest.items()) or "all"
 
 
@@ -834,12 +836,18 @@ def _short(key: str, keys: Iterable[str]) -> str:
 def _legend_below(fig: Any, handles: list[Any], labels: list[str], panels_h: float) -> None:
     """The figure's legend under its panels, in as many columns as its longest label lets fit
     (at most 3); the figure grows by the legend's rows, so the panels keep ``panels_h`` inches."""
+    import textwrap
+
     width = float(fig.get_size_inches()[0])
-    longest = max((len(x) for x in labels), default=1) + 6  # the handle and the gap
-    ncol = max(1, min(3, len(labels), int(width * 19 // longest)))
+    fits = int(width * 17) - 6  # characters of a 7-point label across the figure, less a handle
+    longest = max((len(x) for x in labels), default=1)
+    ncol = max(1, min(3, len(labels), (fits + 6) // (longest + 6)))
+    if ncol == 1:  # a label wider than the figure wraps, on lines of its own
+        labels = [textwrap.fill(x, fits, subsequent_indent="  ") for x in labels]
     fig.legend(handles, labels, loc="lower center", fontsize=7, ncol=ncol, frameon=False)
-    rows = -(-len(labels) // ncol)
-    legend_in = 0.18 * rows + 0.12
+    lines = (sum(x.count("\n") + 1 for x in labels) if ncol == 1
+             else -(-len(labels) // ncol))
+    legend_in = 0.16 * lines + 0.14
     fig.set_size_inches(width, panels_h + legend_in)
     fig.tight_layout(rect=(0, legend_in / (panels_h + legend_in), 1, 1))
 
