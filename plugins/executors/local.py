@@ -176,6 +176,10 @@ class LocalExecutor(Executor):
                             continue
                     if not s.proc.is_alive() or (s.conn in ready):
                         busy.remove(s)
+                        if s.proc.is_alive():
+                            # its end of the pipe closed first: it is exiting, and its exit
+                            # code is known once it is reaped (read at once, it was None)
+                            s.proc.join(2)
                         code = s.proc.exitcode
                         self._kill(s)
                         self._slots.remove(s)
