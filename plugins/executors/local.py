@@ -178,8 +178,9 @@ class LocalExecutor(Executor):
                         busy.remove(s)
                         if s.proc.is_alive():
                             # its end of the pipe closed first: it is exiting, and its exit
-                            # code is known once it is reaped (read at once, it was None)
-                            s.proc.join(2)
+                            # code is known once it is reaped (read at once, it was None);
+                            # as long as _kill's wait, so a loaded machine still reaps it
+                            s.proc.join(5)
                         code = s.proc.exitcode
                         self._kill(s)
                         self._slots.remove(s)
